@@ -1,0 +1,117 @@
+"""Configuration: frozen, hashable dataclasses (safe as static jit arguments).
+
+One place for defaults. ``get_config(name)`` returns a preset: ``paper`` (the sizes of the
+paper, Sec. IV-C), ``small`` (a CPU-trainable variant over the same crop) and ``tiny``
+(for tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class VoxelConfig:
+    """Multi-layer occupancy BEV: a crop of the sensor frame cut into ``shape`` cells.
+
+    Axis order of the grid is ``[X, Y, Z]``: row ``i`` runs along the sensor's x (forward),
+    column ``j`` along y (left), channel ``k`` along z (up).
+    """
+
+    x_range: tuple[float, float] = (-50.0, 50.0)
+    y_range: tuple[float, float] = (-50.0, 50.0)
+    z_range: tuple[float, float] = (-4.0, 3.0)
+    shape: tuple[int, int, int] = (256, 256, 32)
+
+    @property
+    def cell_size(self) -> tuple[float, float, float]:
+        """Metres per cell along x, y, z."""
+        lo_hi = (self.x_range, self.y_range, self.z_range)
+        return tuple((hi - lo) / n for (lo, hi), n in zip(lo_hi, self.shape))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Residual BEV encoder. ``blocks``: (max-pool before the block, kernel size, out channels)."""
+
+    blocks: tuple[tuple[bool, int, int], ...] = (
+        (False, 11, 64),
+        (True, 11, 64),
+        (False, 7, 128),
+        (True, 7, 128),
+        (False, 5, 256),
+        (True, 5, 256),
+    )
+    out_channels: int = 512
+
+
+@dataclass(frozen=True)
+class DescriptorConfig:
+    """Attention-guided descriptor: self-attention, NetVLAD, FC, L2 normalization."""
+
+    mlp_hidden: int = 512
+    clusters: int = 32
+    dim: int = 1024
+    context_gating: bool = True
+
+
+@dataclass(frozen=True)
+class OverlapConfig:
+    """Cross-attention overlap head with a conv classification head."""
+
+    mlp_hidden: int = 512
+    head_hidden: int = 128
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "paper"
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    overlap: OverlapConfig = field(default_factory=OverlapConfig)
+    top_k: int = 25
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """``[h, w, C]`` of the BEV feature the encoder produces."""
+        pools = sum(1 for pool, _, _ in self.encoder.blocks if pool)
+        h, w, _ = self.voxel.shape
+        return (h // 2**pools, w // 2**pools, self.encoder.out_channels)
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+
+PAPER = ModelConfig()
+
+SMALL = ModelConfig(
+    name="small",
+    voxel=VoxelConfig(shape=(128, 128, 16)),
+    encoder=EncoderConfig(
+        blocks=((False, 7, 32), (True, 7, 32), (False, 5, 64), (True, 5, 64), (False, 3, 128), (True, 3, 128)),
+        out_channels=256,
+    ),
+    descriptor=DescriptorConfig(mlp_hidden=256, clusters=32, dim=256),
+    overlap=OverlapConfig(mlp_hidden=256, head_hidden=64),
+)
+
+TINY = ModelConfig(
+    name="tiny",
+    voxel=VoxelConfig(shape=(32, 32, 8)),
+    encoder=EncoderConfig(blocks=((False, 3, 8), (True, 3, 16), (True, 3, 16)), out_channels=32),
+    descriptor=DescriptorConfig(mlp_hidden=32, clusters=4, dim=32),
+    overlap=OverlapConfig(mlp_hidden=32, head_hidden=16),
+    top_k=5,
+)
+
+PRESETS: dict[str, ModelConfig] = {c.name: c for c in (PAPER, SMALL, TINY)}
+
+
+def get_config(name: str) -> ModelConfig:
+    """The preset model config called ``name`` (``paper``, ``small`` or ``tiny``)."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,107 @@
+"""Point cloud -> multi-layer occupancy BEV, by one jitted scatter.
+
+The pure core is :func:`voxelize` (padded buffer + validity mask -> grid). Host helpers pad a
+scan to a bucketed size, so the jitted function compiles once per bucket, and drop non-finite
+points with a warning instead of letting them land anywhere.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from c2f_jax.config import VoxelConfig
+
+MIN_BUCKET = 1024
+
+
+def _cell_indices(points, config: VoxelConfig, xp):
+    """Flat cell index of each point and whether it lies inside the crop. ``points``: [N, 3]."""
+    nx, ny, nz = config.shape
+    lo = xp.asarray([config.x_range[0], config.y_range[0], config.z_range[0]], dtype=points.dtype)
+    hi = xp.asarray([config.x_range[1], config.y_range[1], config.z_range[1]], dtype=points.dtype)
+    size = xp.asarray([nx, ny, nz], dtype=points.dtype)
+    scaled = (points - lo) * (size / (hi - lo))
+    ijk = xp.floor(scaled).astype(xp.int32)
+    inside = xp.all((points >= lo) & (points < hi) & (ijk >= 0) & (ijk < size.astype(xp.int32)), axis=-1)
+    flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
+    return flat, inside
+
+
+@functools.partial(jax.jit, static_argnames=("config", "dtype"))
+def voxelize(
+    points: jax.Array, mask: jax.Array, config: VoxelConfig = VoxelConfig(), dtype=jnp.uint8
+) -> jax.Array:
+    """Binary occupancy of ``points`` ``[N, 3]`` (rows where ``mask`` ``[N]`` is True).
+
+    Returns ``[X, Y, Z]`` (``config.shape``) with 1 where at least one valid point falls.
+    Points outside the crop or non-finite are ignored. ``vmap`` over a leading batch axis works.
+    """
+    points = points.astype(jnp.float32)
+    flat, inside = _cell_indices(points, config, jnp)
+    finite = jnp.all(jnp.isfinite(points), axis=-1)
+    total = int(np.prod(config.shape))
+    target = jnp.where(mask & inside & finite, flat, total)
+    grid = jnp.zeros((total + 1,), dtype).at[target].set(1, mode="drop", unique_indices=False)
+    return grid[:total].reshape(config.shape)
+
+
+def voxelize_numpy(points: np.ndarray, config: VoxelConfig = VoxelConfig()) -> np.ndarray:
+    """Straightforward numpy reference of :func:`voxelize` for ``points`` ``[N, 3]``."""
+    points = np.asarray(points, dtype=np.float32)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    flat, inside = _cell_indices(points, config, np)
+    grid = np.zeros(int(np.prod(config.shape)), np.uint8)
+    grid[flat[inside]] = 1
+    return grid.reshape(config.shape)
+
+
+def bucket_size(n: int, min_bucket: int = MIN_BUCKET) -> int:
+    """Smallest power of two >= max(n, min_bucket): the padded length for ``n`` points."""
+    return max(min_bucket, 1 << max(0, int(n) - 1).bit_length())
+
+
+class PaddedPoints(NamedTuple):
+    points: np.ndarray  # [bucket, 3] float32
+    mask: np.ndarray  # [bucket] bool
+    num_valid: int
+    num_dropped: int  # non-finite rows removed
+
+
+def pad_points(points: np.ndarray, bucket: int | None = None, source: str = "scan") -> PaddedPoints:
+    """Drop non-finite rows of ``points`` ``[N, >=3]`` and pad to a bucketed length.
+
+    Warns (naming ``source``) when rows are dropped or the scan is empty.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"{source}: expected points of shape [N, 3+], got {points.shape}")
+    xyz = points[:, :3].astype(np.float32, copy=False)
+    finite = np.all(np.isfinite(xyz), axis=1)
+    dropped = int(len(xyz) - finite.sum())
+    if dropped:
+        warnings.warn(f"{source}: dropped {dropped} points with NaN/inf coordinates", stacklevel=2)
+        xyz = xyz[finite]
+    if len(xyz) == 0:
+        warnings.warn(f"{source}: empty scan, its BEV is all zeros", stacklevel=2)
+    size = bucket_size(len(xyz)) if bucket is None else bucket
+    if len(xyz) > size:
+        raise ValueError(f"{source}: {len(xyz)} points do not fit a buffer of {size}")
+    buf = np.zeros((size, 3), np.float32)
+    buf[: len(xyz)] = xyz
+    mask = np.zeros(size, bool)
+    mask[: len(xyz)] = True
+    return PaddedPoints(buf, mask, len(xyz), dropped)
+
+
+def voxelize_scan(
+    points: np.ndarray, config: VoxelConfig = VoxelConfig(), source: str = "scan"
+) -> jax.Array:
+    """Host convenience: clean, pad and voxelize one scan ``[N, >=3]`` -> ``[X, Y, Z]`` uint8."""
+    padded = pad_points(points, source=source)
+    return voxelize(jnp.asarray(padded.points), jnp.asarray(padded.mask), config)
