@@ -46,9 +46,9 @@ def voxelize(
     flat, inside = _cell_indices(points, config, jnp)
     finite = jnp.all(jnp.isfinite(points), axis=-1)
     total = int(np.prod(config.shape))
-    target = jnp.where(mask & inside & finite, flat, total)
-    grid = jnp.zeros((total + 1,), dtype).at[target].set(1, mode="drop", unique_indices=False)
-    return grid[:total].reshape(config.shape)
+    target = jnp.where(mask & inside & finite, flat, total)  # out of bounds: dropped
+    grid = jnp.zeros((total,), dtype).at[target].set(1, mode="drop")
+    return grid.reshape(config.shape)
 
 
 def voxelize_numpy(points: np.ndarray, config: VoxelConfig = VoxelConfig()) -> np.ndarray:
