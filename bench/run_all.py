@@ -1,0 +1,334 @@
+"""One-command benchmark: every evaluation sequence, AD / CF / Scan Context, paper Tables I-IV.
+
+Renders (first run) or reuses (the project cache) the simulator's evaluation split -- the
+shipped KITTI trajectories 00 02 05 06 07 08 -- streams each through the online recognizer
+(:func:`c2f_jax.evaluation.evaluate`, mode ``cf``: AD metrics come from the same pass), runs
+the Scan Context baseline, and writes ``<out>/run_all.json`` plus ``<out>/run_all.md`` with
+
+* Table I   Recall@1 / Recall@1% per sequence (Scan Context, Ours-AD, Ours-CF)
+* Table II  AD Recall@1, 10, 15, 20, 25, 1% (candidate selection ability)
+* Table III CF-K Recall@1 for K = 1, 10, 15, 20, 25, 1%
+* Table IV  per-module runtime (ms)
+* the paper's runtime contrast: CF with K=25 vs exhaustive overlap (BEVNet-style) on one
+  sequence; the exhaustive time is extrapolated from a measured subset (stated in the output).
+
+    python bench/run_all.py --quick        # 2 sequences, every 10th scan (~10 min here)
+    python bench/run_all.py                # all 6 sequences, every scan (hours on 2 CPU cores)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import platform
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from c2f_jax import metrics
+from c2f_jax.evaluation import EvalConfig, evaluate
+from c2f_jax.paths import cache_dir
+
+SEQUENCES = ("00", "02", "05", "06", "07", "08")
+QUICK_SEQUENCES = ("00", "07")
+AD_NS = (1, 10, 15, 20, 25)
+CF_KS = ("1", "10", "15", "20", "25", "1%")
+MODULES = (
+    ("Voxelization", "Voxelization"),
+    ("BEV Feature Extraction", "BEV feature extraction"),
+    ("Attention-guided Descriptor Generation", "Attention-guided descriptor generation"),
+    ("Affinity-based Candidate Selection", "Affinity-based candidate selection"),
+    ("Pairwise Overlap Estimation (per pair)", "Pairwise overlap estimation (per pair)"),
+    ("Pairwise Overlap Estimation (K pairs, per query)", "Pairwise overlap estimation (per query)"),
+    ("Total per scan (without loading)", "Total per scan (without loading)"),
+)
+
+
+def parse() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="2 sequences, stride 10, smaller exhaustive subset"
+    )
+    parser.add_argument("--sequences", nargs="+", default=None)
+    parser.add_argument(
+        "--stride", type=int, default=None, help="every n-th scan (quick: 10, full: 1)"
+    )
+    parser.add_argument(
+        "--limit", type=int, default=None, help="at most this many scans per sequence"
+    )
+    parser.add_argument(
+        "--checkpoint", default="small", help="shipped weights; falls back to 'random' if missing"
+    )
+    parser.add_argument(
+        "--model", default="small", help="model preset used with --checkpoint random"
+    )
+    parser.add_argument(
+        "--exclude-seconds",
+        type=float,
+        default=5.0,
+        help="exclusion window (paper: 50 scans = 5 s)",
+    )
+    parser.add_argument("--contrast-sequence", default="00")
+    parser.add_argument(
+        "--exhaustive-scans", type=int, default=None, help="measured subset (quick: 100, full: 400)"
+    )
+    parser.add_argument("--out", default=None, help="default: <cache>/run_all")
+    parser.add_argument("--no-scan-context", dest="scan_context", action="store_false")
+    args = parser.parse_args()
+    args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
+    args.stride = args.stride or (10 if args.quick else 1)
+    args.exhaustive_scans = args.exhaustive_scans or (100 if args.quick else 400)
+    args.exclude = max(1, round(args.exclude_seconds * 10 / args.stride))
+    args.out = Path(args.out) if args.out else cache_dir() / "run_all"
+    return args
+
+
+def resolve_checkpoint(args) -> tuple[str, str | None, str | None]:
+    """``(checkpoint, model, note)``: the shipped weights, or random init with a note why."""
+    try:
+        from c2f_jax.training.checkpointing import load_pretrained
+
+        load_pretrained(args.checkpoint)
+        return args.checkpoint, None, None
+    except (FileNotFoundError, ImportError) as err:
+        note = f"no weights {args.checkpoint!r} ({err}); using RANDOM {args.model} weights: accuracy figures are meaningless"
+        warnings.warn(note, stacklevel=2)
+        return "random", args.model, note
+
+
+def eval_config(args, checkpoint, model, sequence: str, **changes) -> EvalConfig:
+    base = EvalConfig(
+        dataset="sim",
+        sequence=sequence,
+        stride=args.stride,
+        limit=args.limit,
+        checkpoint=checkpoint,
+        model=model,
+        mode="cf",
+        k=25,
+        exclude=args.exclude,
+        out=str(args.out / "runs"),
+        plots=False,
+        scan_context=args.scan_context,
+    )
+    return dataclasses.replace(base, **changes)
+
+
+def runtime_rows(runtime: list[dict]) -> dict[str, dict]:
+    return {row["module"]: row for row in runtime}
+
+
+def contrast(args, checkpoint, model, cf_run: dict) -> dict[str, Any]:
+    """CF (K=25, measured on the whole sequence) vs exhaustive overlap (measured on the first
+    ``exhaustive_scans`` scans, extrapolated to the whole sequence by the number of pairs)."""
+    cfg = eval_config(
+        args,
+        checkpoint,
+        model,
+        args.contrast_sequence,
+        mode="exhaustive",
+        limit=args.exhaustive_scans,
+    )
+    t0 = time.perf_counter()
+    _, result = evaluate(cfg)
+    wall = time.perf_counter() - t0
+    rows = runtime_rows(result["runtime"])
+    per_pair_ms = rows["Pairwise overlap estimation (per pair)"]["mean_ms"]
+    cf_rows = runtime_rows(cf_run["runtime"])
+    front_ms = sum(
+        cf_rows[m]["mean_ms"]
+        for m in (
+            "Voxelization",
+            "BEV feature extraction",
+            "Attention-guided descriptor generation",
+        )
+        if m in cf_rows
+    )
+    n = cf_run["scans"]
+    m = n - 1 - args.exclude
+    pairs = m * (m + 1) // 2
+    per_scan_cf_ms = cf_rows["Total per scan (without loading)"]["mean_ms"]
+    cf_measured_s = per_scan_cf_ms * n / 1e3
+    from c2f_jax.sim.trajectories import get_trajectory
+
+    n_rate = len(get_trajectory(args.contrast_sequence).poses)
+    m_rate = n_rate - 1 - 50
+    pairs_rate = m_rate * (m_rate + 1) // 2
+    return {
+        "sequence": args.contrast_sequence,
+        "scans": n,
+        "exhaustive_measured_subset_scans": args.exhaustive_scans,
+        "exhaustive_measured_pairs": rows["Pairwise overlap estimation (per pair)"]["calls"],
+        "exhaustive_measured_wall_s": wall,
+        "per_pair_ms_exhaustive": per_pair_ms,
+        "per_pair_ms_cf": cf_rows.get("Pairwise overlap estimation (per pair)", {}).get("mean_ms"),
+        "front_end_ms_per_scan": front_ms,
+        "pairs_full_sequence": pairs,
+        "cf_measured_s": cf_measured_s,
+        "exhaustive_extrapolated_s": (n * front_ms + pairs * per_pair_ms) / 1e3,
+        "full_rate_scans": n_rate,
+        "full_rate_pairs": pairs_rate,
+        "cf_full_rate_extrapolated_s": n_rate * per_scan_cf_ms / 1e3,
+        "exhaustive_full_rate_extrapolated_s": (n_rate * front_ms + pairs_rate * per_pair_ms) / 1e3,
+        "note": (
+            f"exhaustive time EXTRAPOLATED: measured {rows['Pairwise overlap estimation (per pair)']['calls']} "
+            f"pairs on the first {args.exhaustive_scans} scans, scaled to all {pairs} pairs of {n} scans"
+        ),
+    }
+
+
+def pct(x) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def mean(values) -> float:
+    vals = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def tables(report: dict) -> str:
+    seqs = list(report["sequences"])
+    head = "| Methods | " + " | ".join(seqs) + " | Mean |\n|---|" + "---|" * (len(seqs) + 1)
+    lines = [f"# run_all ({report['mode']})", "", *report["notes"], ""]
+    lines += ["## Table I: Recall@1 / Recall@1%", "", head]
+    for key, label in (("scan_context", "Scan Context"), ("ad", "Ours-AD"), ("cf", "Ours-CF")):
+        r1 = [report["sequences"][s]["metrics"].get(key, {}).get("recall_at_1") for s in seqs]
+        rp = [report["sequences"][s]["metrics"].get(key, {}).get("recall_at_1pct") for s in seqs]
+        cells = [f"{pct(a)}/{pct(b)}" for a, b in zip(r1, rp)] + [
+            f"{pct(mean(r1))}/{pct(mean(rp))}"
+        ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Table II: candidate selection (Ours-AD Recall@N)",
+        "",
+        head.replace("Methods", ""),
+    ]
+    for n in AD_NS:
+        vals = [report["sequences"][s]["metrics"]["ad"]["recall_at_n"].get(str(n)) for s in seqs]
+        lines.append(
+            f"| Recall@{n} | " + " | ".join(pct(v) for v in vals) + f" | {pct(mean(vals))} |"
+        )
+    vals = [report["sequences"][s]["metrics"]["ad"]["recall_at_1pct"] for s in seqs]
+    lines.append("| Recall@1% | " + " | ".join(pct(v) for v in vals) + f" | {pct(mean(vals))} |")
+    lines += ["", "## Table III: candidate number of Ours-CF (Recall@1)", "", head]
+    for k in CF_KS:
+        vals = [report["sequences"][s]["metrics"].get("k_ablation", {}).get(k) for s in seqs]
+        lines.append(
+            f"| Ours-CF-{k} | " + " | ".join(pct(v) for v in vals) + f" | {pct(mean(vals))} |"
+        )
+    lines += [
+        "",
+        "## Table IV: runtime of modules (ms, mean over scans of all sequences)",
+        "",
+        "| Module | Runtime |",
+        "|---|---|",
+    ]
+    for label, ms in report["runtime_ms"].items():
+        lines.append(f"| {label} | {ms:.2f} |")
+    c = report.get("contrast")
+    if c:
+        lines += [
+            "",
+            f"## CF (K=25) vs exhaustive overlap, sequence {c['sequence']} ({c['scans']} scans)",
+            "",
+            "| | time |",
+            "|---|---|",
+            f"| Ours-CF, measured | {c['cf_measured_s'] / 60:.1f} min |",
+            f"| Exhaustive (BEVNet-style), extrapolated | {c['exhaustive_extrapolated_s'] / 3600:.2f} h |",
+            f"| Every scan ({c['full_rate_scans']} scans, exclusion 50), Ours-CF, extrapolated | {c['cf_full_rate_extrapolated_s'] / 60:.1f} min |",
+            f"| Every scan, exhaustive ({c['full_rate_pairs']} pairs), extrapolated | {c['exhaustive_full_rate_extrapolated_s'] / 3600:.1f} h |",
+            "",
+            c["note"]
+            + f"; {c['per_pair_ms_exhaustive']:.2f} ms per pair, front end {c['front_end_ms_per_scan']:.1f} ms per scan.",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def pooled_runtime(runs: dict[str, dict]) -> dict[str, float]:
+    """Per-module mean over all scans of all sequences (weighted by calls)."""
+    out = {}
+    for label, module in MODULES:
+        rows = [r["runtime_rows"][module] for r in runs.values() if module in r["runtime_rows"]]
+        if rows:
+            out[label] = sum(r["mean_ms"] * r["calls"] for r in rows) / sum(
+                r["calls"] for r in rows
+            )
+    return out
+
+
+def main() -> None:
+    args = parse()
+    args.out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    checkpoint, model, note = resolve_checkpoint(args)
+    notes = [
+        f"Simulated evaluation split (c2f_jax.sim along the shipped KITTI trajectories), stride {args.stride}, "
+        f"exclusion {args.exclude} scans ({args.exclude_seconds} s), K=25, radius {metrics.RADIUS} m; weights: {checkpoint}"
+        + (f" ({model})" if model else "")
+        + f"; machine: {platform.machine()}, 2 shared CPU cores.",
+    ]
+    if note:
+        notes.append(f"WARNING: {note}")
+    from c2f_jax.sim.trajectories import available_trajectories
+
+    missing = [s for s in args.sequences if s not in available_trajectories()]
+    if missing:
+        notes.append(f"SKIPPED: no shipped trajectory for {missing} (c2f_jax/data/kitti/poses).")
+    runs: dict[str, dict] = {}
+    for seq in (s for s in args.sequences if s not in missing):
+        t0 = time.perf_counter()
+        folder, result = evaluate(eval_config(args, checkpoint, model, seq))
+        run = {
+            "folder": str(folder),
+            "scans": json.loads((folder / "config.json").read_text())["sequence"]["scans"],
+            "wall_s": time.perf_counter() - t0,
+            "metrics": dict(result["metrics"] or {}),
+            "runtime": result["runtime"],
+        }
+        run["runtime_rows"] = runtime_rows(result["runtime"])
+        print(f"{seq}: {run['scans']} scans in {run['wall_s']:.0f} s; results in {folder}")
+        runs[seq] = run
+    report = {
+        "mode": "quick" if args.quick else "full",
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "notes": notes,
+        "sequences": runs,
+        "runtime_ms": pooled_runtime(runs),
+    }
+    if args.contrast_sequence in runs:
+        report["contrast"] = contrast(args, checkpoint, model, runs[args.contrast_sequence])
+    report["wall_s"] = time.time() - t_start
+    report["notes"].append(f"Wall time of this run: {report['wall_s'] / 60:.1f} min.")
+    for run in runs.values():
+        run.pop("runtime_rows")
+    (args.out / "run_all.json").write_text(json.dumps(_jsonable(report), indent=1))
+    md = tables(json.loads(json.dumps(_jsonable(report))))
+    (args.out / "run_all.md").write_text(md)
+    print(md)
+    print(f"wrote {args.out / 'run_all.json'} and {args.out / 'run_all.md'}")
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return None if not math.isfinite(value) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    return value
+
+
+if __name__ == "__main__":
+    main()
