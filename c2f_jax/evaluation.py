@@ -1,0 +1,397 @@
+"""Run a place recognizer over a sequence and judge it by the paper's protocol.
+
+``evaluate(EvalConfig(...))`` loads a sequence and a model, streams the scans through
+:class:`~c2f_jax.pipeline.PlaceRecognizer` (the same online path a SLAM front end uses),
+computes the metrics of :mod:`c2f_jax.metrics` (Scan Context beside them) and writes a
+results folder with :mod:`c2f_jax.report`::
+
+    <out>/<sequence name>-<mode>-<YYYYmmdd-HHMMSS>/   (+ <out>/latest -> it)
+      config.json  metrics.json  closures.csv  runtime.csv  rankings.npz  summary.txt  *.png
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from c2f_jax import metrics
+from c2f_jax.pipeline import (
+    STAGES,
+    PlaceRecognizer,
+    QueryResult,
+    RecognizerConfig,
+    descriptor_similarity,
+)
+
+DEMO_TRAJECTORY = "07"
+DEFAULT_SEQUENCE = {"sim": DEMO_TRAJECTORY, "kitti": "00", "kitti360": "0009", "folder": None}
+DEMO_STRIDE = 2  # 551 scans: renders and runs in a few minutes on a 2-core CPU
+RANDOM_CHECKPOINT = "random"
+
+
+class EvaluationError(ValueError):
+    """An evaluation that cannot run as asked (sequence too short, K too large, ...)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Everything one run depends on (written to ``config.json``).
+
+    ``checkpoint``: a shipped name (``small``), a folder with ``params.npz`` +
+    ``model_config.json``, or ``random`` (fresh init of ``model``; for tests and smoke runs).
+    ``model``: preset name; with a checkpoint it must match the checkpoint's config.
+    ``focus_query``: scan for the descriptor-distance plot (default: the last revisit query).
+    ``stride``: every stride-th scan; default :data:`DEMO_STRIDE` for ``sim``, else 1.
+    ``sequence``: default per dataset (:data:`DEFAULT_SEQUENCE`; ``folder``: the root itself).
+    ``scan_context``: also run the Scan Context baseline (needs poses) for the table.
+    """
+
+    dataset: str = "sim"
+    root: str | None = None
+    sequence: str | None = None
+    stride: int | None = None
+    limit: int | None = None
+    checkpoint: str = "small"
+    model: str | None = None
+    seed: int = 0
+    mode: str = "cf"
+    k: int = 25
+    exclude: int = metrics.EXCLUDE
+    radius: float = metrics.RADIUS
+    threshold: float = 0.5
+    out: str = "results"
+    focus_query: int | None = None
+    plots: bool = True
+    progress: bool = True
+    scan_context: bool = True
+
+    def resolved(self) -> EvalConfig:
+        """Defaults that depend on other fields filled in."""
+        stride = self.stride or (DEMO_STRIDE if self.dataset == "sim" else 1)
+        sequence = (
+            self.sequence if self.sequence is not None else DEFAULT_SEQUENCE.get(self.dataset)
+        )
+        return dataclasses.replace(self, stride=stride, sequence=sequence)
+
+
+@dataclass
+class RunRecord:
+    """Per-scan outputs of one pass: query results, descriptors ``[N, D]``, load seconds ``[N]``."""
+
+    name: str
+    results: list[QueryResult]
+    descriptors: np.ndarray
+    load_seconds: np.ndarray
+    recognizer: RecognizerConfig
+
+    @property
+    def answered(self) -> list[QueryResult]:
+        """Queries that had a non-empty database."""
+        return [r for r in self.results if r.num_database > 0]
+
+    def stacked(self) -> dict[str, np.ndarray]:
+        """``queries [Q]``, ``candidates/distances/taus/ranking/ranking_scores [Q, R]``, ``accepted [Q]``."""
+        rs = self.answered
+        out = {"queries": np.asarray([r.index for r in rs], np.int64)}
+        for key in ("candidates", "distances", "taus", "ranking", "ranking_scores"):
+            width = self.recognizer.depth
+            dtype = np.int64 if key in ("candidates", "ranking") else np.float64
+            out[key] = np.asarray([getattr(r, key) for r in rs], dtype).reshape(len(rs), width)
+        out["accepted"] = np.asarray([r.accepted for r in rs], bool)
+        return out
+
+
+# --- running -----------------------------------------------------------------------------------
+
+
+def run_sequence(
+    recognizer: PlaceRecognizer, sequence, progress: bool = True, observers: tuple = ()
+) -> RunRecord:
+    """Stream every scan of ``sequence`` through ``recognizer.process`` in order.
+
+    Each of ``observers`` (callables) also sees every scan, e.g. to describe it for a baseline.
+    """
+    results, load = [], np.zeros(len(sequence))
+    closures = 0
+    bar = tqdm(range(len(sequence)), desc=f"{sequence.name}", unit="scan", disable=not progress)
+    for i in bar:
+        start = time.perf_counter()
+        scan = sequence[i]
+        load[i] = time.perf_counter() - start
+        result = recognizer.process(scan)
+        for observe in observers:
+            observe(scan)
+        closures += result.accepted
+        results.append(result)
+        if i % 10 == 0:
+            bar.set_postfix(closures=closures, refresh=False)
+    return RunRecord(sequence.name, results, recognizer.descriptors, load, recognizer.config)
+
+
+class ScanContextBaseline:
+    """Collects Scan Context descriptors during the pass, then ranks with the same protocol."""
+
+    def __init__(self, exclude: int, candidates: int = metrics.RECALL_NS[-1]):
+        from c2f_jax.baselines import scan_context
+
+        self._sc = scan_context
+        self.config = scan_context.ScanContextConfig(candidates=candidates, exclude=exclude)
+        self.descriptors: list[np.ndarray] = []
+        self.seconds: list[float] = []
+
+    def __call__(self, scan) -> None:
+        start = time.perf_counter()
+        self.descriptors.append(self._sc.scan_context(scan.points, self.config))
+        self.seconds.append(time.perf_counter() - start)
+
+    def metrics(self, positions_2d: np.ndarray, radius: float) -> dict[str, Any]:
+        start = time.perf_counter()
+        ranked, dists = self._sc.retrieve(np.stack(self.descriptors), self.config)
+        seconds = time.perf_counter() - start
+        queries = np.arange(self.config.exclude + 1, len(ranked))
+        out = metrics.place_recognition_metrics(
+            positions_2d,
+            queries,
+            ranked[queries],
+            -dists[queries, 0],
+            exclude=self.config.exclude,
+            radius=radius,
+        )
+        out["describe_ms"] = 1e3 * float(np.median(self.seconds))
+        out["search_ms"] = 1e3 * seconds / max(1, len(queries))
+        return out
+
+
+RUNTIME_LABELS = {
+    "load": "Data loading / rendering",
+    "voxelize": "Voxelization",
+    "encode": "BEV feature extraction",
+    "describe": "Attention-guided descriptor generation",
+    "select": "Affinity-based candidate selection",
+    "verify": "Pairwise overlap estimation (per query)",
+    "prepare": "Overlap entry of the new scan (database side)",
+}
+
+
+def _runtime_row(module: str, seconds: np.ndarray, calls: int | None = None) -> dict[str, Any]:
+    ms = np.asarray(seconds, np.float64) * 1e3
+    return {
+        "module": module,
+        "mean_ms": float(ms.mean()),
+        "median_ms": float(np.median(ms)),
+        "calls": len(ms) if calls is None else calls,
+    }
+
+
+def runtime_table(record: RunRecord) -> list[dict[str, Any]]:
+    """Table IV: milliseconds per module (mean, median over the scans that ran it; the first
+    scan, which compiles everything, is left out), per verified pair, and per scan."""
+    rest = record.results[1:]
+    per_stage = {"load": record.load_seconds[1:]}
+    per_stage |= {st: np.asarray([r.timings[st] for r in rest if st in r.timings]) for st in STAGES}
+    rows = [_runtime_row(RUNTIME_LABELS[st], v) for st, v in per_stage.items() if len(v)]
+    pairs = sum(r.num_verified for r in rest if "verify" in r.timings)
+    if pairs:
+        per_pair = np.full(1, per_stage["verify"].sum() / pairs)
+        rows.append(_runtime_row("Pairwise overlap estimation (per pair)", per_pair, pairs))
+    if rest:
+        total = np.asarray([sum(r.timings.values()) for r in rest])
+        rows.append(_runtime_row("Total per scan (without loading)", total))
+    return rows
+
+
+def compute_metrics(
+    record: RunRecord, positions_2d: np.ndarray, radius: float = metrics.RADIUS
+) -> dict[str, Any]:
+    """Recall@N, Recall@1%, PR figures for AD and this run's mode, the K ablation, and the
+    operating point (precision / recall of the accepted closures at the threshold)."""
+    cfg = record.recognizer
+    s = record.stacked()
+    q = s["queries"]
+    kw = {"exclude": cfg.exclude, "radius": radius}
+    ad_scores = descriptor_similarity(s["distances"][:, 0])
+    out: dict[str, Any] = {
+        "ad": metrics.place_recognition_metrics(positions_2d, q, s["candidates"], ad_scores, **kw)
+    }
+    if cfg.mode != "ad":
+        out[cfg.mode] = metrics.place_recognition_metrics(
+            positions_2d, q, s["ranking"], s["ranking_scores"][:, 0], **kw
+        )
+        ks = sorted({*metrics.ABLATION_KS, cfg.k})
+        out["k_ablation"] = metrics.k_ablation(
+            positions_2d, q, s["candidates"], s["taus"], ks, **kw
+        )
+    has = metrics.revisits(positions_2d, cfg.exclude, radius)[q]
+    correct = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
+    tp = int((s["accepted"] & correct).sum())
+    accepted = int(s["accepted"].sum())
+    out["operating_point"] = {
+        "threshold": cfg.threshold,
+        "accepted": accepted,
+        "true_positives": tp,
+        "false_positives": accepted - tp,
+        "precision": tp / accepted if accepted else float("nan"),
+        "recall": tp / int(has.sum()) if has.any() else float("nan"),
+    }
+    return out
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+
+def load_sequence(config: EvalConfig):
+    """The sequence named by ``config`` (dataset registry), strided / cut as asked."""
+    from c2f_jax import datasets
+
+    if config.dataset == "sim":
+        seq = _demo_sequence(config)
+    else:
+        kwargs: dict[str, Any] = {"sequence": config.sequence}
+        if config.root is None:
+            raise EvaluationError(f"dataset {config.dataset!r} needs --root (the dataset folder)")
+        seq = datasets.load(config.dataset, root=config.root, **kwargs)
+    if config.dataset != "sim" and (config.stride > 1 or config.limit is not None):
+        seq = Subsequence(seq, config.stride, config.limit)
+    return seq
+
+
+def _demo_sequence(config: EvalConfig):
+    """A simulated sequence along a shipped KITTI trajectory; scans rendered once, then read
+    back from ``--root`` or the project cache (``c2f_jax.paths.cache_dir() / "sim"``)."""
+    from c2f_jax import datasets
+
+    return datasets.load(
+        "sim",
+        trajectory=config.sequence,
+        seed=config.seed,
+        stride=config.stride,
+        limit=config.limit,
+        cache=config.root or True,
+    )
+
+
+class Subsequence:
+    """Every ``stride``-th scan of ``base`` (at most ``limit``), same sequence interface."""
+
+    def __init__(self, base, stride: int = 1, limit: int | None = None):
+        if stride < 1:
+            raise EvaluationError(f"stride must be >= 1, got {stride}")
+        self.base, self.stride = base, stride
+        self.indices = np.arange(0, len(base), stride)[: None if limit is None else limit]
+        self.name = base.name if stride == 1 else f"{base.name}-stride{stride}"
+        self.poses, self.positions_2d = self._pick(base.poses), self._pick(base.positions_2d)
+        self.timestamps = self._pick(base.timestamps)
+
+    def _pick(self, values):
+        return None if values is None else np.asarray(values)[self.indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int):
+        return self.base[int(self.indices[i])]
+
+
+def load_model(config: EvalConfig):
+    """``(Network, params)`` from ``config.checkpoint`` (checked against ``config.model``)."""
+    import jax
+
+    from c2f_jax.config import get_config
+    from c2f_jax.model import Network
+
+    if config.checkpoint == RANDOM_CHECKPOINT:
+        model_config = get_config(config.model or "tiny")
+        warnings.warn(
+            f"checkpoint 'random': untrained {model_config.name} params (seed {config.seed})",
+            stacklevel=2,
+        )
+        net = Network(model_config)
+        return net, net.init(jax.random.key(config.seed))
+    from c2f_jax.training.checkpointing import load_pretrained
+
+    model_config, params = load_pretrained(config.checkpoint)
+    if config.model is not None and get_config(config.model) != model_config:
+        raise EvaluationError(
+            f"checkpoint {config.checkpoint!r} was trained with config {model_config.name!r}, "
+            f"which differs from the requested --model={config.model!r}; drop --model or pick a matching checkpoint"
+        )
+    return Network(model_config), params
+
+
+def check_inputs(config: EvalConfig, sequence) -> None:
+    """Fail early, naming the sequence, for runs that cannot produce what was asked."""
+    n = len(sequence)
+    if n <= config.exclude:
+        raise EvaluationError(
+            f"{sequence.name}: {n} scans, too short for the exclusion window of {config.exclude} "
+            f"scans (no query would have a database); use a longer sequence or a smaller --exclude"
+        )
+    largest = n - 1 - config.exclude
+    if config.mode == "cf" and config.k > largest:
+        raise EvaluationError(
+            f"{sequence.name}: --k={config.k} is larger than the largest database ({largest} scans: "
+            f"{n} scans minus the exclusion window of {config.exclude} minus the query); lower --k"
+        )
+
+
+# --- the whole run -----------------------------------------------------------------------------
+
+
+def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
+    """Load (unless ``sequence`` is given: then strided / cut as asked), run, judge and write one
+    evaluation.
+
+    Returns the results folder and ``{"metrics": ... or None, "runtime": [...], "closures": n}``.
+    """
+    if sequence is None:
+        config = config.resolved()
+        sequence = load_sequence(config)
+    else:
+        config = dataclasses.replace(config, stride=config.stride or 1)
+        if config.stride > 1 or config.limit is not None:
+            sequence = Subsequence(sequence, config.stride, config.limit)
+    check_inputs(config, sequence)
+    net, params = load_model(config)
+    depth = max(metrics.RECALL_NS[-1], metrics.one_percent(len(sequence)), config.k)
+    rec_config = RecognizerConfig(
+        mode=config.mode,
+        k=config.k,
+        num_ranked=depth,
+        exclude=config.exclude,
+        threshold=config.threshold,
+    )
+    has_poses = sequence.positions_2d is not None
+    baseline = ScanContextBaseline(config.exclude) if config.scan_context and has_poses else None
+    recognizer = PlaceRecognizer(net, params, rec_config)
+    record = run_sequence(recognizer, sequence, config.progress, (baseline,) if baseline else ())
+    result: dict[str, Any] = {"metrics": None, "runtime": runtime_table(record)}
+    result["closures"] = int(sum(r.accepted for r in record.results))
+    if not has_poses:
+        warnings.warn(
+            f"{sequence.name}: no poses, so loop closures are written but no metrics", stacklevel=2
+        )
+    else:
+        result["metrics"] = compute_metrics(record, sequence.positions_2d, config.radius)
+        if baseline is not None:
+            sc = baseline.metrics(sequence.positions_2d, config.radius)
+            result["metrics"]["scan_context"] = sc
+            for what in ("describe", "search"):
+                result["runtime"].append(
+                    {
+                        "module": f"Scan Context baseline: {what}",
+                        "mean_ms": sc[f"{what}_ms"],
+                        "median_ms": sc[f"{what}_ms"],
+                        "calls": len(sequence),
+                    }
+                )
+    from c2f_jax.report import write_results
+
+    folder = write_results(config, record, sequence, net.config, result)
+    return folder, result

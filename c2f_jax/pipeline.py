@@ -1,0 +1,295 @@
+"""Online loop closure: scans in, accepted closures ``(query, match, tau)`` out.
+
+:class:`PlaceRecognizer` embeds each scan once (voxelize -> encode -> describe), searches the
+database of earlier scans minus the last ``exclude`` ones, verifies candidates with the overlap
+head and inserts the scan. The database lives on the device in buffers whose capacity doubles
+when full, so compiled shapes are capacity buckets (a handful of compiles over a long run, not
+one per insert) and inserts are in-place (donated) row writes: per-scan latency stays flat.
+
+Modes: ``ad`` (descriptor distance only), ``cf`` (coarse-to-fine: verify the top ``k``),
+``exhaustive`` (verify every database scan, BEVNet-style; the paper's runtime contrast).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from c2f_jax.compact import FORMATS as STORAGE_FORMATS
+from c2f_jax.compact import compress
+from c2f_jax.voxelize import voxelize_scan
+
+MODES = ("ad", "cf", "exhaustive")
+STAGES = ("voxelize", "encode", "describe", "select", "verify", "prepare")
+
+
+@dataclass(frozen=True)
+class RecognizerConfig:
+    """``k``: candidates verified in ``cf``; ``num_ranked``: descriptor candidates kept per query
+    (Recall@N depth, >= ``k``); ``threshold``: accept a loop when its score >= threshold;
+    ``chunk``: pairs per verification call in ``exhaustive``; ``storage``: dtype of the stored
+    overlap entries (``float32``, ``bfloat16``, ``int8``; see :mod:`c2f_jax.compact`)."""
+
+    mode: str = "cf"
+    k: int = 25
+    num_ranked: int = 25
+    exclude: int = 50
+    threshold: float = 0.5
+    initial_capacity: int = 256
+    chunk: int = 32
+    storage: str = "float32"
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.k < 1 or self.num_ranked < 1 or self.exclude < 0 or self.chunk < 1:
+            raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
+        if self.initial_capacity < 1:
+            raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
+        if self.storage not in STORAGE_FORMATS:
+            raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
+
+    @property
+    def depth(self) -> int:
+        """Descriptor candidates retrieved per query: enough for Recall@N and for ``k``."""
+        return max(self.num_ranked, self.k)
+
+
+@dataclass(frozen=True)
+class LoopClosure:
+    query: int
+    match: int
+    tau: float
+
+
+@dataclass
+class QueryResult:
+    """One query against the database ``[0, num_database)``.
+
+    ``candidates`` ``[R]``: descriptor ranking (``-1`` padding), ``distances`` ``[R]`` their
+    descriptor distances, ``taus`` ``[R]`` their overlap scores (``nan`` where not verified).
+    ``ranking`` / ``ranking_scores`` ``[R]``: this mode's final order (score: tau, or
+    ``1 - d / 2`` in ``ad``). ``match`` / ``score`` are its first entry.
+    """
+
+    index: int
+    num_database: int
+    candidates: np.ndarray
+    distances: np.ndarray
+    taus: np.ndarray
+    ranking: np.ndarray
+    ranking_scores: np.ndarray
+    accepted: bool
+    timings: dict[str, float] = field(default_factory=dict)
+    num_verified: int = 0
+
+    @property
+    def match(self) -> int:
+        return int(self.ranking[0]) if len(self.ranking) else -1
+
+    @property
+    def score(self) -> float:
+        return float(self.ranking_scores[0]) if len(self.ranking_scores) else float("nan")
+
+    @property
+    def closure(self) -> LoopClosure | None:
+        return LoopClosure(self.index, self.match, self.score) if self.accepted else None
+
+
+def descriptor_similarity(distance):
+    """AD score in [0, 1] from the Euclidean distance of L2-normalized descriptors."""
+    return 1.0 - distance / 2.0
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _set_rows(buffers, index: jax.Array, rows):
+    return jax.tree.map(
+        lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r.astype(b.dtype), index, 0),
+        buffers,
+        rows,
+    )
+
+
+class GrowingStore:
+    """A pytree of device arrays ``[capacity, ...]`` filled row by row.
+
+    Capacity doubles when full (one copy, then in-place donated writes), so jitted consumers
+    see only a few distinct shapes over a long run.
+    """
+
+    def __init__(self, capacity: int = 256):
+        self.size = 0
+        self.data = None
+        self._initial = capacity
+
+    @property
+    def capacity(self) -> int:
+        return 0 if self.data is None else jax.tree.leaves(self.data)[0].shape[0]
+
+    def append(self, rows) -> int:
+        if self.data is None:
+            self.data = jax.tree.map(lambda r: jnp.zeros((self._initial, *r.shape), r.dtype), rows)
+        elif self.size == self.capacity:
+            self.data = jax.tree.map(lambda b: jnp.concatenate([b, jnp.zeros_like(b)]), self.data)
+        self.data = _set_rows(self.data, jnp.int32(self.size), rows)
+        self.size += 1
+        return self.size - 1
+
+
+def _timed(timings: dict[str, float], stage: str, fn, *args):
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _kernels(network):
+    """Jitted search kernels of ``network`` (compiled once per capacity bucket and ``k``)."""
+    from c2f_jax.retrieval import select_candidates
+
+    @functools.partial(jax.jit, static_argnames="k")
+    def select(query_desc, db_desc, num_database, k):
+        valid = jnp.arange(db_desc.shape[0]) < num_database
+        return select_candidates(query_desc, db_desc, k, valid)
+
+    @jax.jit
+    def verify_at(params, query_feat, entries, idx):
+        rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
+        tau = network.apply_verify(params, query_feat, rows)[0]
+        return jnp.where(idx >= 0, tau, jnp.nan)
+
+    @functools.partial(jax.jit, static_argnames="storage")
+    def prepare(params, feat, storage):
+        return compress(network.apply_prepare_candidate(params, feat), storage)
+
+    return select, verify_at, prepare
+
+
+class PlaceRecognizer:
+    """Online place recognizer over a stream of scans.
+
+    >>> rec = PlaceRecognizer(Network(config), params)
+    >>> for scan in sequence:
+    ...     closure = rec.process(scan).closure   # LoopClosure or None
+
+    ``add`` inserts without searching, ``query`` searches without inserting; ``process`` does
+    both (query against ``[0, len - exclude)``, then insert), embedding the scan once. The
+    database keeps per scan its descriptor ``[D]`` and its verify-ready overlap entry
+    (``Network.prepare_candidate``, stored as ``config.storage``).
+    """
+
+    def __init__(self, network, params, config: RecognizerConfig = RecognizerConfig()):
+        self.network = network
+        self.params = params
+        self.config = config
+        self.model_config = network.config
+        self._select, self._verify_at, self._prepare = _kernels(network)
+        self._store = GrowingStore(max(config.initial_capacity, config.depth))
+
+    def __len__(self) -> int:
+        return self._store.size
+
+    @property
+    def capacity(self) -> int:
+        return self._store.capacity
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        """``[len, D]`` descriptors of the inserted scans."""
+        if self._store.data is None:
+            return np.zeros((0, self.model_config.descriptor.dim), np.float32)
+        return np.asarray(self._store.data["desc"][: len(self)])
+
+    def embed(self, scan, timings: dict[str, float] | None = None):
+        """BEV feature ``[h, w, C]`` and descriptor ``[D]`` of a scan (``Scan`` or ``[N, 3+]``)."""
+        timings = {} if timings is None else timings
+        points = getattr(scan, "points", scan)
+        source = str(getattr(scan, "source", "scan"))
+        bev = _timed(timings, "voxelize", voxelize_scan, points, self.model_config.voxel, source)
+        feat = _timed(timings, "encode", self.network.encode, self.params, bev[None])
+        desc = _timed(timings, "describe", self.network.describe, self.params, feat)
+        return feat[0], desc[0]
+
+    def add(self, scan) -> int:
+        """Insert a scan; returns its database index."""
+        return self._insert(*self.embed(scan), {})
+
+    def query(self, scan, exclude: int | None = None) -> QueryResult:
+        """Search the database without inserting (``exclude`` newest scans skipped)."""
+        timings: dict[str, float] = {}
+        feat, desc = self.embed(scan, timings)
+        exclude = self.config.exclude if exclude is None else exclude
+        return self._search(feat, desc, len(self), len(self) - exclude, timings)
+
+    def process(self, scan) -> QueryResult:
+        """Online step: query the scan against ``[0, len - exclude)``, then insert it."""
+        timings: dict[str, float] = {}
+        feat, desc = self.embed(scan, timings)
+        index = len(self)
+        result = self._search(feat, desc, index, index - self.config.exclude, timings)
+        self._insert(feat, desc, timings)
+        return result
+
+    def _insert(self, feat, desc, timings) -> int:
+        entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
+        return self._store.append({"desc": desc, "entry": entry})
+
+    def _search(self, feat, desc, index: int, num_database: int, timings) -> QueryResult:
+        cfg = self.config
+        num_database = max(0, num_database)
+        if num_database == 0:
+            empty_i, empty_f = np.full(0, -1), np.full(0, np.nan)
+            return QueryResult(
+                index, 0, empty_i, empty_f, empty_f, empty_i, empty_f, False, timings
+            )
+        db = self._store.data
+        idx, dist = _timed(
+            timings, "select", self._select, desc, db["desc"], num_database, cfg.depth
+        )
+        idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
+        taus = np.full(len(idx), np.nan)
+        if cfg.mode == "ad":
+            ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
+        elif cfg.mode == "cf":
+            taus[: cfg.k] = self._verify(feat, idx[: cfg.k], cfg.k, timings)
+            order = np.argsort(-np.nan_to_num(taus[: cfg.k], nan=-np.inf), kind="stable")
+            ranking = np.concatenate([idx[: cfg.k][order], idx[cfg.k :]])
+            scores = np.concatenate([taus[: cfg.k][order], np.full(len(idx) - cfg.k, np.nan)])
+        else:
+            all_taus = self._verify(feat, np.arange(num_database), cfg.chunk, timings)
+            taus = np.where(idx >= 0, all_taus[np.maximum(idx, 0)], np.nan)
+            order = np.argsort(-all_taus, kind="stable")[: len(idx)]
+            pad = len(idx) - len(order)
+            ranking = np.concatenate([order, np.full(pad, -1)])
+            scores = np.concatenate([all_taus[order], np.full(pad, np.nan)])
+        accepted = bool(ranking[0] >= 0 and scores[0] >= cfg.threshold)
+        verified = {"ad": 0, "cf": cfg.k, "exhaustive": num_database}[cfg.mode]
+        return QueryResult(
+            index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified
+        )
+
+    def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
+        """Overlap score of the query against database rows ``idx`` (``-1`` -> ``nan``), in
+        calls of ``size`` pairs (one compiled shape)."""
+        padded = np.full(-(-len(idx) // size) * size, -1, np.int32)
+        padded[: len(idx)] = idx
+        entries = self._store.data["entry"]
+        taus = [
+            _timed(
+                timings,
+                "verify",
+                self._verify_at,
+                self.params,
+                feat,
+                entries,
+                jnp.asarray(padded[i : i + size]),
+            )
+            for i in range(0, len(padded), size)
+        ]
+        return np.asarray(jnp.concatenate(taus), np.float64)[: len(idx)]

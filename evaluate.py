@@ -1,0 +1,66 @@
+"""Loop-closure evaluation by the paper's protocol; with no flags, the built-in demo.
+
+    python evaluate.py                                   # simulated KITTI 07, shipped small weights
+    python evaluate.py --dataset=kitti --root=/data/kitti --sequence=00
+    python evaluate.py --mode=ad                         # descriptor only
+    python evaluate.py --mode=exhaustive --limit=300     # overlap against every database scan
+
+Writes ``<out>/<run>/`` (+ ``<out>/latest``): metrics.json, config.json, closures.csv,
+runtime.csv, rankings.npz, plots, summary.txt; prints the summary table.
+"""
+
+import dataclasses
+import sys
+
+from absl import app, flags, logging
+
+_F = flags.FLAGS
+flags.DEFINE_enum("dataset", "sim", ["sim", "kitti", "kitti360", "folder"], "Dataset loader.")
+flags.DEFINE_string("root", None, "Dataset root folder; for sim, where renders are cached.")
+flags.DEFINE_string(
+    "sequence",
+    None,
+    "Sequence id (default sim: 07, the demo; kitti: 00; kitti360: 0009). For sim, the shipped "
+    "KITTI trajectory to drive; for folder, an optional subfolder of --root.",
+)
+flags.DEFINE_integer(
+    "stride", None, "Use every stride-th scan (default: 2 for sim, the demo; else 1)."
+)
+flags.DEFINE_integer("limit", None, "Use at most this many scans.")
+flags.DEFINE_string("checkpoint", "small", "Shipped weights name, a weights folder, or 'random'.")
+flags.DEFINE_string("model", None, "Model preset (paper/small/tiny); must match the checkpoint.")
+flags.DEFINE_enum(
+    "mode",
+    "cf",
+    ["ad", "cf", "exhaustive"],
+    "Descriptor only, coarse-to-fine, or exhaustive overlap.",
+)
+flags.DEFINE_integer("k", 25, "Candidates verified by the overlap head (cf).")
+flags.DEFINE_integer("exclude", 50, "Exclusion window: the newest scans a query may not match.")
+flags.DEFINE_float("radius", 10.0, "True-match radius in metres (2-D).")
+flags.DEFINE_float("threshold", 0.5, "Accept a loop closure when its score (tau) reaches this.")
+flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
+flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
+flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")
+flags.DEFINE_bool("plots", True, "Write the PNG figures.")
+flags.DEFINE_bool("scan_context", True, "Also run the Scan Context baseline (needs poses).")
+
+
+def main(argv):
+    del argv
+    logging.set_verbosity(logging.WARNING)  # keep jax's backend probing off the terminal
+    from c2f_jax.evaluation import EvalConfig, evaluate
+    from c2f_jax.report import summary_table
+
+    fields = (f.name for f in dataclasses.fields(EvalConfig))
+    config = EvalConfig(**{name: getattr(_F, name) for name in fields if name in _F})
+    try:
+        folder, result = evaluate(config)
+    except (ValueError, FileNotFoundError, ImportError) as err:
+        sys.exit(f"evaluate.py: {err}")
+    print(summary_table(folder.name, result, result["runtime"]))
+    print(f"results: {folder}")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,140 @@
+"""The paper's protocol on hand-checked toy cases and on the real KITTI 00 trajectory."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from c2f_jax import metrics
+
+KITTI_00 = Path("/work/shared/kitti/poses/00.txt")
+
+
+def three_revisits():
+    """60 scans along x every 5 m, then three returns: 60 near scan 0, 61 near 5, 62 near 10."""
+    pos = np.zeros((63, 2))
+    pos[:60, 0] = 5.0 * np.arange(60)
+    pos[60:, 0] = [1.0, 25.0, 50.0]
+    pos[60:, 1] = 0.5
+    return pos
+
+
+def test_revisits_three_loops():
+    has = metrics.revisits(three_revisits())
+    assert np.flatnonzero(has).tolist() == [60, 61, 62]
+
+
+def test_revisits_respects_exclusion_window():
+    pos = np.zeros((60, 2))  # standing still: every scan is within 0 m of every other
+    has = metrics.revisits(pos, exclude=50)
+    assert not has[:51].any()  # query 50's database [0, 0) is empty
+    assert has[51:].all()
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    st.integers(0, 10_000),
+    st.integers(1, 80),
+    st.integers(0, 20),
+    st.floats(0.5, 20.0),
+    st.sampled_from([7, 64, 4096]),
+)
+def test_revisits_matches_brute_force(seed, n, exclude, radius, chunk):
+    pos = np.random.default_rng(seed).uniform(0, 40, (n, 2))
+    expect = [
+        any(np.linalg.norm(pos[i] - pos[j]) <= radius for j in range(max(0, i - exclude)))
+        for i in range(n)
+    ]
+    assert metrics.revisits(pos, exclude, radius, chunk=chunk).tolist() == expect
+
+
+@pytest.mark.skipif(not KITTI_00.exists(), reason="shared KITTI poses not mounted")
+def test_kitti_00_has_944_revisits():
+    poses = np.loadtxt(KITTI_00)
+    assert metrics.revisits(poses[:, [3, 11]]).sum() == 944
+
+
+def test_recall_at_one_is_two_thirds():
+    pos = three_revisits()
+    queries = np.arange(51, 63)
+    cand = np.full((len(queries), 3), -1)
+    cand[queries == 60] = [1, 8, 9]  # correct top-1 (scan 1 is 4 m away)
+    cand[queries == 61] = [9, 5, 0]  # wrong (20 m), then correct
+    cand[queries == 62] = [10, -1, -1]  # correct
+    correct = metrics.match_correct(pos, queries, cand)
+    counted = metrics.revisits(pos)[queries]
+    np.testing.assert_allclose(
+        metrics.recall_at_n(correct, counted, [1, 2, 3, 30]), [2 / 3, 1, 1, 1]
+    )
+    out = metrics.place_recognition_metrics(pos, queries, cand, ns=[1, 2])
+    assert out["num_revisits"] == 3
+    assert out["recall_at_1"] == pytest.approx(2 / 3)
+    assert out["recall_at_n"] == {1: pytest.approx(2 / 3), 2: 1.0}
+    assert out["one_percent_n"] == 1
+    assert out["recall_at_1pct"] == pytest.approx(2 / 3)
+
+
+def test_match_correct_radius_and_padding():
+    pos = np.array([[0.0, 0.0], [6.0, 8.0], [6.0, 8.1]])
+    correct = metrics.match_correct(pos, np.array([0]), np.array([[1, 2, -1]]))
+    assert correct.tolist() == [[True, False, False]]  # exactly 10 m counts, 10.08 m does not
+
+
+def test_one_percent():
+    assert metrics.one_percent(4541) == 45
+    assert metrics.one_percent(1101) == 11
+    assert metrics.one_percent(30) == 1
+
+
+def test_rerank_orders_only_the_first_k():
+    cand = np.array([[5, 6, 7, 8]])
+    taus = np.array([[0.1, 0.9, 0.5, 0.99]])
+    assert metrics.rerank(cand, taus, 3).tolist() == [[6, 7, 5, 8]]
+    assert metrics.rerank(cand, taus, 1).tolist() == [[5, 6, 7, 8]]
+    padded = metrics.rerank(np.array([[5, -1]]), np.array([[0.2, np.nan]]), 2)
+    assert padded.tolist() == [[5, -1]]
+
+
+def test_k_ablation_from_one_pass():
+    pos = three_revisits()
+    queries = np.array([60, 61, 62])
+    cand = np.array([[8, 9, 1], [5, 9, 0], [0, 10, 1]])  # correct at rank 3, 1, 2
+    taus = np.array([[0.2, 0.1, 0.9], [0.5, 0.6, 0.1], [0.1, 0.8, 0.3]])
+    out = metrics.k_ablation(pos, queries, cand, taus, ks=(1, 2, 3, 4))
+    assert out["1"] == pytest.approx(1 / 3)  # K=1 is descriptor-only
+    assert out["2"] == pytest.approx(1 / 3)  # query 61 now prefers scan 9 (tau 0.6)
+    assert out["3"] == pytest.approx(2 / 3)
+    assert np.isnan(out["4"])  # not verified that deep
+    shallow = np.where(np.arange(3) < 2, taus, np.nan)  # column 3 never verified
+    assert np.isnan(metrics.k_ablation(pos, queries, cand, shallow, ks=(2, 3))["3"])
+    assert out["1%"] == out["1"]
+
+
+def test_precision_recall_hand_checked():
+    scores = np.array([0.9, 0.8, 0.7, 0.6])
+    correct = np.array([True, False, True, False])
+    has_revisit = np.array([True, True, True, False])
+    pr = metrics.precision_recall(scores, correct, has_revisit)
+    np.testing.assert_allclose(pr.precision, [1, 1 / 2, 2 / 3, 1 / 2])
+    np.testing.assert_allclose(pr.recall, [1 / 3, 1 / 3, 2 / 3, 2 / 3])
+    assert pr.f1_max == pytest.approx(2 / 3)
+    assert pr.f1_threshold == pytest.approx(0.7)
+    assert pr.recall_at_full_precision == pytest.approx(1 / 3)
+
+
+def test_precision_recall_ties_and_no_positives():
+    pr = metrics.precision_recall(
+        np.array([0.5, 0.5]), np.array([True, False]), np.array([True, True])
+    )
+    assert pr.thresholds.tolist() == [0.5]  # a threshold accepts both tied queries or neither
+    assert pr.precision.tolist() == [0.5]
+    assert pr.recall_at_full_precision == 0.0
+    none = metrics.precision_recall(np.array([0.3]), np.array([False]), np.array([False]))
+    assert none.f1_max == 0.0 and none.recall.tolist() == [0.0]
+
+
+def test_bad_positions_shape():
+    with pytest.raises(ValueError, match=r"\[N, 2\]"):
+        metrics.revisits(np.zeros((5, 3)))

@@ -1,0 +1,143 @@
+"""PlaceRecognizer: online results equal a straightforward batch reference; growth; exclusion."""
+
+import functools
+
+import numpy as np
+import pytest
+from toyseq import ToySequence, tiny_network
+
+from c2f_jax.pipeline import GrowingStore, PlaceRecognizer, RecognizerConfig
+from c2f_jax.voxelize import voxelize_scan
+
+EXCLUDE = 10
+
+
+@functools.lru_cache
+def toy():
+    seq = ToySequence()
+    return seq, [seq[i] for i in range(len(seq))]
+
+
+@functools.lru_cache
+def online(mode: str, storage: str = "float32"):
+    net, params = tiny_network()
+    cfg = RecognizerConfig(
+        mode=mode, k=4, num_ranked=6, exclude=EXCLUDE, threshold=0.5, chunk=8, storage=storage
+    )
+    rec = PlaceRecognizer(net, params, cfg)
+    return rec, [rec.process(scan) for scan in toy()[1]]
+
+
+@functools.lru_cache
+def batch_reference():
+    """All features and descriptors first, then numpy distances and net.verify of every pair."""
+    net, params = tiny_network()
+    scans = toy()[1]
+    feats = np.concatenate(
+        [net.encode(params, voxelize_scan(s.points, net.config.voxel)[None]) for s in scans]
+    )
+    descs = np.concatenate([net.describe(params, f[None]) for f in feats])
+    dist = np.linalg.norm(descs[:, None] - descs[None], axis=-1)
+    taus = np.stack([np.asarray(net.verify(params, feats[i], feats)[0]) for i in range(len(feats))])
+    return descs, dist, taus
+
+
+def test_empty_database_for_the_first_queries():
+    _, results = online("cf")
+    for r in results[: EXCLUDE + 1]:
+        assert r.num_database == 0 and r.match == -1 and not r.accepted and r.closure is None
+    assert results[EXCLUDE + 1].num_database == 1
+
+
+def test_candidates_respect_the_exclusion_window():
+    _, results = online("cf")
+    for r in results:
+        valid = r.candidates[r.candidates >= 0]
+        assert (valid < r.index - EXCLUDE).all()
+        assert len(valid) == min(6, r.num_database)
+        assert len(set(valid.tolist())) == len(valid)
+
+
+@pytest.mark.parametrize("mode", ["ad", "cf", "exhaustive"])
+def test_online_equals_batch_reference(mode):
+    descs, dist, taus = batch_reference()
+    rec, results = online(mode)
+    np.testing.assert_allclose(rec.descriptors, descs, atol=1e-5)
+    for r in results[EXCLUDE + 1 :]:
+        db = r.index - EXCLUDE
+        ref_sorted = np.sort(dist[r.index, :db])[:6]
+        got = r.candidates[r.candidates >= 0]
+        np.testing.assert_allclose(r.distances[: len(got)], ref_sorted, atol=1e-4)
+        np.testing.assert_allclose(dist[r.index, got], r.distances[: len(got)], atol=1e-4)
+        if mode == "ad":
+            assert np.isnan(r.taus).all() and r.match == got[0]
+            continue
+        verified = got[:4] if mode == "cf" else np.arange(db)
+        np.testing.assert_allclose(r.ranking_scores[0], taus[r.index, verified].max(), atol=1e-5)
+        np.testing.assert_allclose(
+            r.taus[: len(got)][: len(verified)], taus[r.index, got][: len(verified)], atol=1e-5
+        )
+        assert r.accepted == (r.score >= 0.5)
+        assert taus[r.index, r.match] == pytest.approx(r.score, abs=1e-5)
+
+
+def test_exhaustive_ranks_every_database_scan_by_tau():
+    _, _, taus = batch_reference()
+    _, results = online("exhaustive")
+    r = results[-1]
+    expect = np.argsort(-taus[r.index, : r.index - EXCLUDE], kind="stable")[:6]
+    np.testing.assert_allclose(taus[r.index, r.ranking], taus[r.index, expect], atol=1e-5)
+
+
+def test_compact_storage_changes_taus_little():
+    _, exact = online("cf")
+    _, bf16 = online("cf", "bfloat16")
+    a = np.concatenate([r.taus[:4] for r in exact[EXCLUDE + 5 :]])
+    b = np.concatenate([r.taus[:4] for r in bf16[EXCLUDE + 5 :]])
+    np.testing.assert_allclose(a, b, atol=2e-2)
+
+
+def test_capacity_grows_geometrically_without_recompiling_each_insert():
+    net, params = tiny_network()
+    rec = PlaceRecognizer(
+        net, params, RecognizerConfig(mode="cf", k=2, num_ranked=3, exclude=2, initial_capacity=4)
+    )
+    select_before = rec._select._cache_size()
+    verify_before = rec._verify_at._cache_size()
+    capacities = []
+    for scan in toy()[1][:17]:
+        rec.process(scan)
+        capacities.append(rec.capacity)
+    assert sorted(set(capacities)) == [4, 8, 16, 32]
+    assert len(rec) == 17
+    assert rec._select._cache_size() - select_before <= 4  # one per capacity bucket
+    assert rec._verify_at._cache_size() - verify_before <= 4
+
+
+def test_query_does_not_insert_and_add_does():
+    net, params = tiny_network()
+    rec = PlaceRecognizer(net, params, RecognizerConfig(mode="ad", k=1, num_ranked=3, exclude=0))
+    scans = toy()[1]
+    assert rec.add(scans[0]) == 0 and rec.add(scans[15]) == 1
+    r = rec.query(scans[0])
+    assert len(rec) == 2 and r.num_database == 2
+    assert r.match == 0 and r.distances[0] == pytest.approx(0.0, abs=1e-3)
+    assert rec.query(scans[0], exclude=2).num_database == 0
+
+
+def test_growing_store_keeps_rows_across_growth():
+    store = GrowingStore(capacity=2)
+    for i in range(5):
+        store.append({"a": np.full(3, i, np.float32), "b": np.int32(i)})
+    assert store.capacity == 8 and store.size == 5
+    np.testing.assert_array_equal(np.asarray(store.data["a"][:5, 0]), np.arange(5))
+    np.testing.assert_array_equal(np.asarray(store.data["b"][:5]), np.arange(5))
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="mode"):
+        RecognizerConfig(mode="fast")
+    with pytest.raises(ValueError, match="k"):
+        RecognizerConfig(k=0)
+    with pytest.raises(ValueError, match="storage"):
+        RecognizerConfig(storage="float8")
