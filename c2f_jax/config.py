@@ -33,7 +33,12 @@ class VoxelConfig:
 
 @dataclass(frozen=True)
 class EncoderConfig:
-    """Residual BEV encoder. ``blocks``: (max-pool before the block, kernel size, out channels)."""
+    """Residual BEV encoder. ``blocks``: (max-pool before the block, kernel size, out channels).
+
+    ``norm_groups``: groups of the masked group norm (0: one group per channel, i.e. a masked
+    instance norm over the occupied cells, which is what batch norm with per-scan statistics
+    computes at batch size 1). ``submanifold``: zero every conv output at inactive cells.
+    """
 
     blocks: tuple[tuple[bool, int, int], ...] = (
         (False, 11, 64),
@@ -44,6 +49,17 @@ class EncoderConfig:
         (True, 5, 256),
     )
     out_channels: int = 512
+    norm_groups: int = 0
+    submanifold: bool = True
+
+    def __post_init__(self):
+        if not self.blocks:
+            raise ValueError("EncoderConfig.blocks must name at least one block")
+        for _, kernel, channels in self.blocks:
+            if kernel % 2 != 1 or channels % 4 != 0:
+                raise ValueError(
+                    f"EncoderConfig: need odd kernels and channels divisible by 4, got {kernel}, {channels}"
+                )
 
 
 @dataclass(frozen=True)
@@ -58,20 +74,41 @@ class DescriptorConfig:
 
 @dataclass(frozen=True)
 class OverlapConfig:
-    """Cross-attention overlap head with a conv classification head."""
+    """Cross-attention overlap head with a conv classification head.
 
-    mlp_hidden: int = 512
-    head_hidden: int = 128
+    ``attn_dim``: width of the query/key projections; ``mlp_hidden``: hidden width of the
+    fusion MLP ``cat(f, att) -> hidden -> C`` (the value projection maps straight to it);
+    ``head_hidden``: channels of the first 3x3 conv of the classification head;
+    ``max_cells``: cap on the occupied cells a scan attends over (those nearest the sensor are
+    kept; 0 = all ``h*w``). Exact whenever a scan has at most that many occupied cells.
+    """
+
+    attn_dim: int = 64
+    mlp_hidden: int = 128
+    head_hidden: int = 64
+    max_cells: int = 768
 
 
 @dataclass(frozen=True)
 class ModelConfig:
+    """The whole model: BEV grid, encoder, descriptor, overlap head and ``top_k`` candidates."""
+
     name: str = "paper"
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
     overlap: OverlapConfig = field(default_factory=OverlapConfig)
     top_k: int = 25
+
+    def __post_init__(self):
+        pools = sum(1 for pool, _, _ in self.encoder.blocks if pool)
+        h, w, _ = self.voxel.shape
+        if h % 2**pools or w % 2**pools:
+            raise ValueError(
+                f"ModelConfig {self.name!r}: BEV {self.voxel.shape[:2]} not divisible by 2**{pools} pools"
+            )
+        if self.top_k < 1:
+            raise ValueError(f"ModelConfig {self.name!r}: top_k must be >= 1, got {self.top_k}")
 
     @property
     def feature_shape(self) -> tuple[int, int, int]:
@@ -90,11 +127,18 @@ SMALL = ModelConfig(
     name="small",
     voxel=VoxelConfig(shape=(128, 128, 16)),
     encoder=EncoderConfig(
-        blocks=((False, 7, 32), (True, 7, 32), (False, 5, 64), (True, 5, 64), (False, 3, 128), (True, 3, 128)),
+        blocks=(
+            (False, 7, 32),
+            (True, 7, 32),
+            (False, 5, 64),
+            (True, 5, 64),
+            (False, 3, 128),
+            (True, 3, 128),
+        ),
         out_channels=256,
     ),
     descriptor=DescriptorConfig(mlp_hidden=256, clusters=32, dim=256),
-    overlap=OverlapConfig(mlp_hidden=256, head_hidden=64),
+    overlap=OverlapConfig(attn_dim=64, mlp_hidden=64, head_hidden=64, max_cells=0),
 )
 
 TINY = ModelConfig(
@@ -102,7 +146,7 @@ TINY = ModelConfig(
     voxel=VoxelConfig(shape=(32, 32, 8)),
     encoder=EncoderConfig(blocks=((False, 3, 8), (True, 3, 16), (True, 3, 16)), out_channels=32),
     descriptor=DescriptorConfig(mlp_hidden=32, clusters=4, dim=32),
-    overlap=OverlapConfig(mlp_hidden=32, head_hidden=16),
+    overlap=OverlapConfig(attn_dim=16, mlp_hidden=16, head_hidden=8, max_cells=0),
     top_k=5,
 )
 

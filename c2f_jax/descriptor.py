@@ -1,0 +1,122 @@
+"""Attention-guided global descriptor: ``[B, h, w, C]`` BEV feature -> ``[B, D]`` (paper Sec. III-B).
+
+Self-attention over the ``h*w`` cells (Q, K, V: C->C, ``softmax(QK^T / sqrt(C)) V``), then
+``f' = f + MLP(cat(f, A))`` with a three-layer MLP, NetVLAD with soft assignment, intra- and
+global L2 normalization, an FC layer to ``D``, optional context gating, L2 normalization.
+
+Empty cells (``mask`` False) are masked out as attention keys and carry zero VLAD weight, so
+their features cannot change the descriptor. There is no positional encoding, so the
+descriptor is invariant to any permutation of the cells of a feature map (e.g. rotating the
+*feature map* by 180 degrees); the convolutional encoder before it is not rotation-equivariant.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from c2f_jax.config import DescriptorConfig
+
+
+def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
+    return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(jnp.square(x), axis=axis, keepdims=True), eps))
+
+
+def masked_softmax(logits: jax.Array, key_mask: jax.Array) -> jax.Array:
+    """Softmax over the last axis of ``logits`` ``[..., Nq, Nk]`` restricted to ``key_mask`` ``[..., Nk]``.
+
+    Rows whose keys are all masked come out all zero instead of uniform.
+    """
+    weights, total = _masked_exp(logits, key_mask)
+    return weights / total
+
+
+def masked_attention(
+    query: jax.Array, key: jax.Array, value: jax.Array, key_mask: jax.Array
+) -> jax.Array:
+    """``softmax(q k^T / sqrt(d)) v`` over the keys in ``key_mask``: ``[..., Nq, d]`` -> ``[..., Nq, dv]``.
+
+    Normalizes after the value product (one pass less over the ``Nq x Nk`` weights); queries
+    with no valid key get zeros.
+    """
+    logits = jnp.einsum("...qd,...kd->...qk", query, key) * (1.0 / jnp.sqrt(float(query.shape[-1])))
+    weights, total = _masked_exp(logits, key_mask)
+    return jnp.einsum("...qk,...kv->...qv", weights, value) / total
+
+
+def _masked_exp(logits: jax.Array, key_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    keep = key_mask[..., None, :]
+    peak = jax.lax.stop_gradient(jnp.max(jnp.where(keep, logits, -1e30), axis=-1, keepdims=True))
+    weights = jnp.where(keep, jnp.exp(jnp.minimum(logits - peak, 0.0)), 0.0)
+    return weights, jnp.maximum(jnp.sum(weights, axis=-1, keepdims=True), 1e-30)
+
+
+class MLP(nn.Module):
+    """Dense layers with ReLU between them (none after the last)."""
+
+    widths: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, width in enumerate(self.widths):
+            if i:
+                x = nn.relu(x)
+            x = nn.Dense(width, name=f"dense{i}")(x)
+        return x
+
+
+class SelfAttention(nn.Module):
+    """``f + MLP(cat(f, softmax(QK^T/sqrt(C))V))`` over cells ``[B, N, C]`` with key mask ``[B, N]``."""
+
+    mlp_hidden: int
+
+    @nn.compact
+    def __call__(self, f: jax.Array, mask: jax.Array) -> jax.Array:
+        c = f.shape[-1]
+        q, k, v = (nn.Dense(c, name=n)(f) for n in ("query", "key", "value"))
+        context = masked_attention(q, k, v, mask)
+        fused = MLP((self.mlp_hidden, self.mlp_hidden, c), name="mlp")(
+            jnp.concatenate([f, context], -1)
+        )
+        return f + fused
+
+
+class NetVLAD(nn.Module):
+    """Masked NetVLAD: cells ``[B, N, C]``, weights ``[B, N]`` -> ``[B, clusters * C]`` (L2-normalized)."""
+
+    clusters: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array, weight: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        assign = jax.nn.softmax(nn.Dense(self.clusters, name="assign")(x), axis=-1)
+        assign = assign * weight[..., None]
+        centers = self.param(
+            "centers", nn.initializers.normal(1.0 / jnp.sqrt(c)), (self.clusters, c)
+        )
+        vlad = jnp.einsum("bnk,bnc->bkc", assign, x) - jnp.sum(assign, axis=1)[..., None] * centers
+        vlad = l2_normalize(vlad, axis=-1)
+        return l2_normalize(vlad.reshape(x.shape[0], -1))
+
+
+class Descriptor(nn.Module):
+    """``[B, h, w, C]`` feature + ``[B, h, w]`` mask -> ``[B, dim]`` L2-normalized descriptor.
+
+    A scan without any occupied cell gets a constant (parameter-only) descriptor.
+    """
+
+    config: DescriptorConfig
+
+    @nn.compact
+    def __call__(self, feat: jax.Array, mask: jax.Array) -> jax.Array:
+        cfg = self.config
+        b, h, w, c = feat.shape
+        m = mask.reshape(b, h * w).astype(feat.dtype)
+        f = feat.reshape(b, h * w, c) * m[..., None]
+        f = SelfAttention(cfg.mlp_hidden, name="attention")(f, m > 0)
+        v = NetVLAD(cfg.clusters, name="netvlad")(f, m)
+        v = nn.Dense(cfg.dim, name="fc")(v)
+        if cfg.context_gating:
+            v = v * jax.nn.sigmoid(nn.Dense(cfg.dim, name="gating")(v))
+        return l2_normalize(v)

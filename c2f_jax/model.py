@@ -1,0 +1,199 @@
+"""The functional coarse-to-fine API: a frozen :class:`Network` namespace built from a config.
+
+All methods are pure functions of an explicit parameter pytree
+``{'encoder': ..., 'descriptor': ..., 'overlap': ...}`` (no mutable state). ``apply_*`` are
+the unjitted forms (compose them inside your own ``jit``/``grad``); the short names are the same
+functions jitted once per instance::
+
+    net = Network(get_config("small"))
+    params = net.init(jax.random.key(0))
+    feat = net.encode(params, bev)                      # [B, X, Y, Z] -> [B, h, w, C]
+    desc = net.describe(params, feat)                   # [B, h, w, C] -> [B, D]
+    entry = net.prepare_candidate(params, feat)         # database side, once per scan
+    tau, map_q, map_c = net.verify(params, feat[0], entry)   # cands: [K, h, w, C] or Entry[K]
+
+Fast route for a database: at insertion store ``prepare_candidate(params, feat[None])`` (optionally
+``compact.compress``-ed, e.g. bfloat16), stack the ``K`` selected entries along axis 0 and pass
+them to ``verify``; raw ``[K, h, w, C]`` features also work but redo the per-scan work each query.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from c2f_jax import compact, overlap
+from c2f_jax.config import ModelConfig, get_config
+from c2f_jax.descriptor import Descriptor
+from c2f_jax.encoder import Encoder, active_mask, pooled_masks
+
+Params = dict[str, Any]
+_JIT: dict[ModelConfig, dict[str, Any]] = {}
+_JITTED = ("encode", "describe", "overlap_logits", "prepare_candidate", "verify", "feature_mask")
+
+
+@dataclasses.dataclass(frozen=True)
+class Network:
+    """Encoder, descriptor and overlap head of ``config``; hashable, usable as a static jit arg."""
+
+    config: ModelConfig
+
+    def __post_init__(self):
+        if isinstance(self.config, str):
+            object.__setattr__(self, "config", get_config(self.config))
+        if self.config not in _JIT:  # one compile cache per config, shared by equal instances
+            _JIT[self.config] = {n: jax.jit(getattr(self, f"apply_{n}")) for n in _JITTED}
+        for name, fn in _JIT[self.config].items():
+            object.__setattr__(self, name, fn)
+
+    @property
+    def encoder(self) -> Encoder:
+        return Encoder(self.config.encoder)
+
+    @property
+    def descriptor(self) -> Descriptor:
+        return Descriptor(self.config.descriptor)
+
+    def init(self, rng: jax.Array) -> Params:
+        """All parameters ``{'encoder', 'descriptor', 'overlap'}``, float32, drawn from ``rng``.
+
+        Kernels ~ N(0, 1/fan_in), NetVLAD centres ~ N(0, 1/C), biases 0, norm scales 1. One
+        normal draw for the whole tree (compiles in a fraction of per-layer initializers' time).
+        """
+        return _init_params(self.param_shapes(), rng)
+
+    def param_shapes(self) -> Params:
+        """``ShapeDtypeStruct`` tree of the parameters (nothing allocated)."""
+        h, w, c = self.config.feature_shape
+        key = jax.random.key(0)
+        bev = jax.ShapeDtypeStruct((1, *self.config.voxel.shape), jnp.float32)
+        feat = jax.ShapeDtypeStruct((1, h, w, c), jnp.float32)
+        mask = jax.ShapeDtypeStruct((1, h, w), jnp.bool_)
+        return {
+            "encoder": jax.eval_shape(self.encoder.init, key, bev)["params"],
+            "descriptor": jax.eval_shape(self.descriptor.init, key, feat, mask)["params"],
+            "overlap": overlap.param_shapes(self.config.overlap, c),
+        }
+
+    def param_counts(self, params: Params) -> dict[str, int]:
+        """Number of parameters per network (arrays or ``ShapeDtypeStruct`` leaves)."""
+        return {k: sum(int(x.size) for x in jax.tree.leaves(v)) for k, v in params.items()}
+
+    # ------------------------------------------------------------------ unjitted pure forms
+    def apply_encode(self, params: Params, bev: jax.Array) -> jax.Array:
+        """``[B, X, Y, Z]`` occupancy (uint8/float) -> ``[B, h, w, C]`` float32, 0 at empty cells."""
+        self._check(bev, self.config.voxel.shape, "bev")
+        return self.encoder.apply({"params": params["encoder"]}, bev)
+
+    def apply_feature_mask(self, x: jax.Array) -> jax.Array:
+        """Occupied cells ``[B, h, w]`` bool of a BEV ``[B, X, Y, Z]`` or a feature ``[B, h, w, C]``."""
+        if x.shape[-3:] == self.config.voxel.shape:
+            pools = sum(1 for p, _, _ in self.config.encoder.blocks if p)
+            return pooled_masks(active_mask(x), pools)[-1][..., 0] > 0
+        if x.shape[-3:] == self.config.feature_shape:
+            return jnp.any(x != 0, axis=-1)
+        raise ValueError(
+            f"feature_mask: shape {x.shape} is neither a BEV {self.config.voxel.shape} "
+            f"nor a feature {self.config.feature_shape} of config {self.config.name!r}"
+        )
+
+    def apply_describe(
+        self, params: Params, feat: jax.Array, mask: jax.Array | None = None
+    ) -> jax.Array:
+        """``[B, h, w, C]`` (+ ``[B, h, w]`` mask; default nonzero cells) -> ``[B, D]``, L2-normalized."""
+        self._check(feat, self.config.feature_shape, "feat")
+        mask = self.apply_feature_mask(feat) if mask is None else mask
+        return self.descriptor.apply({"params": params["descriptor"]}, feat, mask)
+
+    def apply_prepare_candidate(
+        self, params: Params, feat: jax.Array, mask: jax.Array | None = None
+    ) -> overlap.Entry:
+        """Verify-ready database entry of ``[h, w, C]`` or ``[K, h, w, C]`` features (float32)."""
+        if feat.ndim == 4:
+            return jax.vmap(lambda f, m: self.apply_prepare_candidate(params, f, m))(
+                feat, self.apply_feature_mask(feat) if mask is None else mask
+            )
+        self._check(feat, self.config.feature_shape, "feat", batched=False)
+        return overlap.prepare(params["overlap"], feat, mask, self.config.overlap.max_cells)
+
+    def apply_overlap_logits(
+        self,
+        params: Params,
+        feat_p: jax.Array,
+        feat_q: jax.Array,
+        mask_p: jax.Array | None = None,
+        mask_q: jax.Array | None = None,
+    ) -> tuple[jax.Array, jax.Array]:
+        """Per-cell overlap logits ``([B, h, w], [B, h, w])`` of pairs; mask the loss by ``feature_mask``."""
+        p = self.apply_prepare_candidate(params, feat_p, mask_p)
+        q = self.apply_prepare_candidate(params, feat_q, mask_q)
+        folded, grid = overlap.fold(params["overlap"]), self.config.feature_shape[:2]
+        return jax.vmap(lambda a, b: overlap.pair_logits(params["overlap"], a, b, grid, folded))(
+            p, q
+        )
+
+    def apply_verify(self, params: Params, query_feat: jax.Array, cand_feats):
+        """Overlap of one query with ``K`` candidates as ONE ``vmap`` over ``K``.
+
+        ``query_feat`` ``[h, w, C]``; ``cand_feats`` ``[K, h, w, C]`` features (any float dtype)
+        or an :class:`~c2f_jax.overlap.Entry` with leading axis ``K`` from
+        :meth:`prepare_candidate`, optionally :func:`c2f_jax.compact.compress`-ed. Returns
+        ``(tau [K], map_q [K, h, w], map_c [K, h, w])``; maps are 0 at empty cells.
+        """
+        ov = params["overlap"]
+        query = self.apply_prepare_candidate(params, query_feat)
+        if isinstance(cand_feats, overlap.Entry):
+            cands = compact.decompress(cand_feats)
+        else:
+            self._check(cand_feats, self.config.feature_shape, "cand_feats")
+            cands = self.apply_prepare_candidate(params, cand_feats)
+        folded, grid = overlap.fold(ov), self.config.feature_shape[:2]
+        return jax.vmap(lambda c: overlap.pair_verify(ov, query, c, grid, folded))(cands)
+
+    apply_encoder = apply_encode
+    apply_descriptor = apply_describe
+
+    def _check(self, x, shape, what: str, batched: bool = True):
+        want = (x.ndim == len(shape) + 1) if batched else (x.ndim == len(shape))
+        if not want or tuple(x.shape[-len(shape) :]) != tuple(shape):
+            lead = "[B, ...]" if batched else "unbatched"
+            raise ValueError(
+                f"{what}: expected {lead} shape ending in {tuple(shape)} for config "
+                f"{self.config.name!r}, got {tuple(x.shape)}"
+            )
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_draw(shapes: tuple, rng: jax.Array) -> list[jax.Array]:
+    sizes = [math.prod(shape) for _, shape in shapes]
+    noise = jax.random.normal(rng, (sum(sizes),), jnp.float32)
+    out, start = [], 0
+    for (name, shape), size in zip(shapes, sizes):
+        if name.endswith("bias"):
+            out.append(jnp.zeros(shape, jnp.float32))
+        elif name.endswith("scale"):
+            out.append(jnp.ones(shape, jnp.float32))
+        else:
+            fan_in = shape[-1] if name.endswith("centers") else math.prod(shape[:-1])
+            out.append(noise[start : start + size].reshape(shape) / math.sqrt(fan_in))
+        start += size
+    return out
+
+
+def _init_params(shapes: Params, rng: jax.Array) -> Params:
+    flat, treedef = jax.tree_util.tree_flatten_with_path(shapes)
+    spec = tuple(
+        ("/".join(str(getattr(k, "key", k)) for k in path), tuple(leaf.shape))
+        for path, leaf in flat
+    )
+    return jax.tree.unflatten(treedef, _init_draw(spec, rng))
+
+
+def init(config: ModelConfig, rng: jax.Array) -> Params:
+    """Functional alias of :meth:`Network.init`."""
+    return Network(config).init(rng)

@@ -1,0 +1,99 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from nets_helpers import random_bev, tiny_net, tiny_params
+
+from c2f_jax.config import get_config
+from c2f_jax.descriptor import NetVLAD, masked_softmax
+from c2f_jax.model import Network
+
+
+@pytest.fixture(scope="module")
+def feats():
+    net, params = tiny_net(), tiny_params()
+    bev = random_bev(2, seed=3)
+    return bev, np.asarray(net.encode(params, bev))
+
+
+@pytest.mark.parametrize("name", ["paper", "small", "tiny"])
+def test_descriptor_shape(name):
+    cfg = get_config(name)
+    net = Network(cfg)
+    params = jax.eval_shape(net.init, jax.random.key(0))
+    out = jax.eval_shape(
+        net.apply_describe, params, jax.ShapeDtypeStruct((3, *cfg.feature_shape), jnp.float32)
+    )
+    assert out.shape == (3, cfg.descriptor.dim)
+
+
+def test_descriptor_unit_norm_and_jit_matches_eager(feats):
+    net, params = tiny_net(), tiny_params()
+    desc = np.asarray(net.describe(params, feats[1]))
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=-1), 1.0, rtol=1e-5)
+    with jax.disable_jit():
+        eager = net.apply_describe(params, jnp.asarray(feats[1]))
+    np.testing.assert_allclose(desc, eager, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(desc[0], desc[1], atol=1e-3)
+
+
+def test_netvlad_invariant_to_permuting_cells():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 20, 6)).astype(np.float32)
+    w = (rng.random((2, 20)) < 0.7).astype(np.float32)
+    vlad = NetVLAD(clusters=3)
+    variables = vlad.init(jax.random.key(0), x, w)
+    perm = rng.permutation(20)
+    a = vlad.apply(variables, x, w)
+    b = vlad.apply(variables, x[:, perm], w[:, perm])
+    assert a.shape == (2, 18)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_describe_invariant_to_permuting_cells(feats):
+    net, params = tiny_net(), tiny_params()
+    feat = feats[1][:1]
+    h, w, c = feat.shape[1:]
+    perm = np.random.default_rng(1).permutation(h * w)
+    shuffled = feat.reshape(1, h * w, c)[:, perm].reshape(feat.shape)
+    np.testing.assert_allclose(
+        net.describe(params, shuffled), net.describe(params, feat), rtol=1e-4, atol=1e-5
+    )
+
+
+def test_empty_cells_change_nothing(feats):
+    net, params = tiny_net(), tiny_params()
+    feat = feats[1]
+    mask = np.asarray(net.feature_mask(feat))
+    noise = np.random.default_rng(2).normal(size=feat.shape).astype(np.float32) * 10
+    dirty = np.where(mask[..., None], feat, noise)
+    clean = net.describe(params, feat, mask)
+    np.testing.assert_allclose(net.describe(params, dirty, mask), clean, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(net.describe(params, dirty), clean, atol=1e-3)  # mask from nonzero cells
+
+
+def test_rotation_by_180_degrees(feats):
+    """Documents the (un)invariance to a reverse revisit (the scan turned by 180 degrees).
+
+    Rotating the *feature map* permutes its cells, so the descriptor is exactly invariant.
+    Rotating the *scan* is not: the learned conv kernels are not rotation-equivariant and the
+    stride-2 pooling grid shifts by a cell, so the pipeline's invariance must be learned.
+    """
+    net, params = tiny_net(), tiny_params()
+    bev, feat = feats
+    desc = np.asarray(net.describe(params, feat))
+    rotated_feat = np.ascontiguousarray(feat[:, ::-1, ::-1])
+    np.testing.assert_allclose(net.describe(params, rotated_feat), desc, rtol=1e-4, atol=1e-5)
+    rotated_scan = np.ascontiguousarray(bev[:, ::-1, ::-1])
+    desc_scan = np.asarray(net.describe(params, net.encode(params, rotated_scan)))
+    assert np.min(np.linalg.norm(desc_scan - desc, axis=-1)) > 1e-3
+
+
+def test_masked_softmax_rows():
+    logits = jnp.asarray([[1.0, 2.0, 3.0], [0.5, 0.5, 9.0]])
+    keep = jnp.asarray([True, True, False])
+    w = np.asarray(masked_softmax(logits, keep))
+    np.testing.assert_allclose(w.sum(-1), 1.0, rtol=1e-6)
+    assert np.all(w[:, 2] == 0)
+    none = np.asarray(masked_softmax(logits, jnp.zeros(3, bool)))
+    assert np.all(none == 0)
