@@ -1,0 +1,214 @@
+"""Pair batches (stage 1) and triplet index batches (stage 2) drawn from a :class:`ScanSet`.
+
+Every batch is a pure function of ``(seed, stage, step)``, so a resumed run draws exactly the
+batches the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from c2f_jax.config import VoxelConfig
+from c2f_jax.training.cache import ScanSet, augment_bev
+from c2f_jax.training.supervision import (
+    feature_occupancy,
+    overlap_ground_truth,
+    planar_relative_pose,
+    yaw_matrix,
+)
+
+
+def step_rng(seed: int, stage: int, step: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), int(stage), int(step)])
+
+
+def neighbours(scans: ScanSet, radius: float) -> list[np.ndarray]:
+    """For each scan, the indices of scans of the same sequence closer than ``radius`` metres (itself included)."""
+    out: list[np.ndarray] = [np.empty(0, np.int64)] * len(scans)
+    for s in np.unique(scans.seq):
+        idx = np.flatnonzero(scans.seq == s)
+        pos = scans.positions[idx]
+        for start in range(0, len(idx), 512):
+            block = pos[start : start + 512]
+            d = np.linalg.norm(block[:, None, :] - pos[None, :, :], axis=-1)
+            for row, i in enumerate(idx[start : start + 512]):
+                out[i] = idx[d[row] < radius]
+    return out
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    yaw_prob: float = 0.8
+    sector_prob: float = 0.3
+    sector_deg: tuple[float, float] = (30.0, 90.0)
+    samples_per_voxel: int = 2
+
+
+def random_view(
+    bev: np.ndarray, voxel: VoxelConfig, rng: np.random.Generator, aug: AugmentConfig
+) -> tuple[np.ndarray, float]:
+    """An augmented copy of ``bev`` ``[X, Y, Z]`` and the yaw applied to it (radians)."""
+    yaw = float(rng.uniform(-np.pi, np.pi)) if rng.random() < aug.yaw_prob else 0.0
+    sector = None
+    if rng.random() < aug.sector_prob:
+        width = np.deg2rad(rng.uniform(*aug.sector_deg))
+        sector = (float(rng.uniform(0, 2 * np.pi)), float(width))
+    if yaw == 0.0 and sector is None:
+        return bev, 0.0
+    return augment_bev(bev, voxel, rng, yaw, sector, aug.samples_per_voxel), yaw
+
+
+class PairSampler:
+    """Stage-1 batches: pairs 0..``max_distance`` m apart (plus a ``far_fraction`` of disjoint pairs).
+
+    A batch is ``dict(bev_p, bev_q [B, X, Y, Z] uint8, gt_p, gt_q, mask_p, mask_q [B, h, w] bool)``.
+    """
+
+    def __init__(
+        self,
+        scans: ScanSet,
+        voxel: VoxelConfig,
+        num_pools: int,
+        max_distance: float = 60.0,
+        far_fraction: float = 0.2,
+        far_distance: float = 150.0,
+        radius: int = 1,
+        augment: AugmentConfig | None = None,
+    ):
+        self.scans, self.voxel, self.num_pools = scans, voxel, num_pools
+        self.near = neighbours(scans, max_distance)
+        self.far_fraction, self.far_distance, self.radius = far_fraction, far_distance, radius
+        self.augment = augment
+
+    def _far_partner(self, i: int, rng: np.random.Generator) -> int:
+        for _ in range(20):
+            j = int(rng.integers(len(self.scans)))
+            if self.scans.seq[j] != self.scans.seq[i]:
+                return j
+            if (
+                np.linalg.norm(self.scans.positions[j] - self.scans.positions[i])
+                > self.far_distance
+            ):
+                return j
+        return int(rng.integers(len(self.scans)))
+
+    def pair(self, i: int, j: int, rng: np.random.Generator | None) -> dict[str, np.ndarray]:
+        bev_p, bev_q = self.scans.bev(i), self.scans.bev(j)
+        same = self.scans.seq[i] == self.scans.seq[j]
+        p_to_q = planar_relative_pose(self.scans.poses[i], self.scans.poses[j]) if same else None
+        if rng is not None and self.augment is not None:
+            bev_p, yaw_p = random_view(bev_p, self.voxel, rng, self.augment)
+            bev_q, yaw_q = random_view(bev_q, self.voxel, rng, self.augment)
+            if p_to_q is not None:
+                p_to_q = yaw_matrix(yaw_q) @ p_to_q @ yaw_matrix(-yaw_p)
+        occ_p = feature_occupancy(bev_p, self.num_pools)
+        occ_q = feature_occupancy(bev_q, self.num_pools)
+        if p_to_q is None:
+            gt_p, gt_q = np.zeros_like(occ_p), np.zeros_like(occ_q)
+        else:
+            gt_p, gt_q = overlap_ground_truth(occ_p, occ_q, p_to_q, self.voxel, self.radius)
+        return dict(bev_p=bev_p, bev_q=bev_q, gt_p=gt_p, gt_q=gt_q, mask_p=occ_p, mask_q=occ_q)
+
+    def draw_indices(self, rng: np.random.Generator, batch_size: int) -> list[tuple[int, int]]:
+        out = []
+        for _ in range(batch_size):
+            i = int(rng.integers(len(self.scans)))
+            if rng.random() < self.far_fraction:
+                out.append((i, self._far_partner(i, rng)))
+            else:
+                out.append((i, int(rng.choice(self.near[i]))))
+        return out
+
+    def batch(self, seed: int, step: int, batch_size: int) -> dict[str, np.ndarray]:
+        rng = step_rng(seed, 1, step)
+        pairs = [self.pair(i, j, rng) for i, j in self.draw_indices(rng, batch_size)]
+        return {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
+
+    def fixed_pairs(self, seed: int, count: int) -> list[tuple[int, int]]:
+        """A reproducible list of validation pairs (no augmentation)."""
+        return self.draw_indices(step_rng(seed, 101, 0), count)
+
+
+class TripletSampler:
+    """Stage-2 index batches ``[B, 1 + P + N]`` (query, positives, negatives) over a ScanSet.
+
+    Positives lie within ``pos_radius`` m in the same sequence; when the query has a revisit
+    (a positive more than ``revisit_gap`` frames away: another pass, lane or direction), one
+    positive is always a revisit. Negatives are scans farther than ``neg_radius`` m or of other
+    sequences; ``hard_fraction`` of them are the query's nearest negatives in descriptor space
+    among the ``mine_pool`` closest (from :meth:`set_descriptors`), the rest uniform.
+    """
+
+    def __init__(
+        self,
+        scans: ScanSet,
+        pos_radius: float = 10.0,
+        neg_radius: float = 50.0,
+        positives: int = 2,
+        negatives: int = 10,
+        revisit_gap: int = 50,
+        revisit_query_fraction: float = 0.5,
+        hard_fraction: float = 0.5,
+        mine_pool: int = 50,
+    ):
+        self.scans = scans
+        self.num_pos, self.num_neg = positives, negatives
+        self.neg_radius = neg_radius
+        self.hard_fraction, self.mine_pool = hard_fraction, mine_pool
+        self.revisit_query_fraction = revisit_query_fraction
+        near = neighbours(scans, pos_radius)
+        self.pos = [n[n != i] for i, n in enumerate(near)]
+        self.revisit = [
+            p[np.abs(scans.frames[p] - scans.frames[i]) > revisit_gap]
+            for i, p in enumerate(self.pos)
+        ]
+        self.queries = np.flatnonzero([len(p) > 0 for p in self.pos])
+        self.revisit_queries = np.flatnonzero([len(r) > 0 for r in self.revisit])
+        if len(self.queries) == 0:
+            raise ValueError(f"no scan has a positive within {pos_radius} m; cannot form triplets")
+        self.descriptors: np.ndarray | None = None
+
+    def set_descriptors(self, descriptors: np.ndarray | None) -> None:
+        """Descriptor cache ``[N, D]`` for hard-negative mining (None: uniform negatives only)."""
+        self.descriptors = None if descriptors is None else np.asarray(descriptors, np.float32)
+
+    def _is_negative(self, i: int) -> np.ndarray:
+        far = (
+            np.linalg.norm(self.scans.positions - self.scans.positions[i], axis=1) > self.neg_radius
+        )
+        return far | (self.scans.seq != self.scans.seq[i])
+
+    def _negatives(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        candidates = np.flatnonzero(self._is_negative(i))
+        if len(candidates) == 0:
+            raise ValueError(f"scan {i} has no negative farther than {self.neg_radius} m")
+        hard = 0 if self.descriptors is None else int(round(self.hard_fraction * self.num_neg))
+        chosen = []
+        if hard:
+            d = np.sum((self.descriptors[candidates] - self.descriptors[i]) ** 2, axis=1)
+            pool = candidates[np.argsort(d)[: self.mine_pool]]
+            chosen.append(rng.choice(pool, size=hard, replace=len(pool) < hard))
+        rest = self.num_neg - hard
+        chosen.append(rng.choice(candidates, size=rest, replace=len(candidates) < rest))
+        return np.concatenate(chosen)
+
+    def _positives(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        picks = []
+        if len(self.revisit[i]):
+            picks.append(rng.choice(self.revisit[i], size=1))
+        rest = self.num_pos - sum(len(p) for p in picks)
+        picks.append(rng.choice(self.pos[i], size=rest, replace=len(self.pos[i]) < rest))
+        return np.concatenate(picks)[: self.num_pos]
+
+    def batch(self, seed: int, step: int, batch_size: int) -> np.ndarray:
+        rng = step_rng(seed, 2, step)
+        rows = []
+        for _ in range(batch_size):
+            if len(self.revisit_queries) and rng.random() < self.revisit_query_fraction:
+                i = int(rng.choice(self.revisit_queries))
+            else:
+                i = int(rng.choice(self.queries))
+            rows.append(np.concatenate([[i], self._positives(i, rng), self._negatives(i, rng)]))
+        return np.stack(rows).astype(np.int64)

@@ -1,0 +1,93 @@
+"""Validation during training: overlap-map IoU (stage 1) and descriptor Recall@1 (stage 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from c2f_jax import metrics
+from c2f_jax.model import Network
+from c2f_jax.training.cache import ScanSet
+from c2f_jax.training.data import PairSampler
+from c2f_jax.training.supervision import map_iou
+
+
+def overlap_validation(
+    net: Network, params: dict, sampler: PairSampler, pairs: list[tuple[int, int]], chunk: int = 8
+) -> dict[str, float]:
+    """IoU of predicted (logit > 0) vs ground-truth maps on occupied cells, over overlapping pairs.
+
+    Also: ``far_fp``, the share of occupied cells predicted positive in pairs without overlap, and
+    ``tau_near`` / ``tau_far``, the mean overlap score of each kind of pair.
+    """
+    ious, far_fp, tau_near, tau_far = [], [], [], []
+    for start in range(0, len(pairs), chunk):
+        items = [sampler.pair(i, j, None) for i, j in pairs[start : start + chunk]]
+        batch = {k: np.stack([it[k] for it in items]) for k in items[0]}
+        b = len(items)
+        feat = net.encode(params, np.concatenate([batch["bev_p"], batch["bev_q"]]))
+        lp, lq = net.overlap_logits(params, feat[:b], feat[b:], batch["mask_p"], batch["mask_q"])
+        lp, lq = np.asarray(lp), np.asarray(lq)
+        for n in range(b):
+            for logits, side in ((lp[n], "p"), (lq[n], "q")):
+                mask, gt = batch[f"mask_{side}"][n], batch[f"gt_{side}"][n]
+                if not mask.any():
+                    continue
+                tau = float(np.mean(1.0 / (1.0 + np.exp(-logits[mask]))))
+                if gt.any():
+                    ious.append(map_iou(logits > 0, gt, mask))
+                    tau_near.append(tau)
+                else:
+                    far_fp.append(float(np.mean(logits[mask] > 0)))
+                    tau_far.append(tau)
+    mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
+    return {
+        "iou": mean(ious),
+        "far_fp": mean(far_fp),
+        "tau_near": mean(tau_near),
+        "tau_far": mean(tau_far),
+    }
+
+
+def padded_map(fn, items: np.ndarray, chunk: int) -> np.ndarray:
+    """``fn`` over fixed-size chunks of ``items`` (the last one zero-padded: one compilation)."""
+    out = []
+    for s in range(0, len(items), chunk):
+        part = np.asarray(items[s : s + chunk])
+        n = len(part)
+        if n < chunk:
+            part = np.concatenate([part, np.zeros((chunk - n, *part.shape[1:]), part.dtype)])
+        out.append(np.asarray(fn(part))[:n])
+    return np.concatenate(out)
+
+
+def descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 64) -> np.ndarray:
+    """Descriptors ``[N, D]`` of cached features ``[N, h, w, C]`` (any float dtype)."""
+    return padded_map(lambda f: net.describe(params, f.astype(np.float32)), feats, chunk)
+
+
+def recall_at_1(
+    desc: np.ndarray, scans: ScanSet, exclude_frames: int = 50, radius: float = 10.0
+) -> float:
+    """Descriptor-only Recall@1 with the evaluation protocol, per sequence of ``scans``, pooled.
+
+    A query is counted when a scan more than ``exclude_frames`` source frames earlier lies within
+    ``radius`` m; it is correct when its nearest earlier descriptor (outside the window) does.
+    """
+    hits, counted = 0, 0
+    for s in np.unique(scans.seq):
+        idx = np.flatnonzero(scans.seq == s)
+        frames, pos, d = scans.frames[idx], scans.positions[idx], desc[idx]
+        stride = max(1, int(np.median(np.diff(frames))) if len(frames) > 1 else 1)
+        exclude = max(1, exclude_frames // stride)
+        has = metrics.revisits(pos, exclude=exclude, radius=radius)
+        queries = np.flatnonzero(has)
+        if len(queries) == 0:
+            continue
+        best = np.empty(len(queries), np.int64)
+        for n, q in enumerate(queries):
+            dist = np.sum((d[: q - exclude] - d[q]) ** 2, axis=1)
+            best[n] = int(np.argmin(dist))
+        correct = metrics.match_correct(pos, queries, best[:, None], radius=radius)
+        hits += int(correct.sum())
+        counted += len(queries)
+    return float(hits / counted) if counted else float("nan")

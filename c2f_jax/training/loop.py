@@ -1,0 +1,474 @@
+"""``train_and_evaluate(config, workdir)``: stage 1 (encoder + overlap head), then stage 2 (descriptor).
+
+Workdir layout::
+
+    config.json               resolved config + model config (checked on resume)
+    metrics.jsonl, curves.png
+    stage1/{latest,best}/     orbax checkpoints, best.json
+    stage2/{latest,best}/ ... features_{train,val}.npy (frozen-encoder feature caches)
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+from tqdm import tqdm
+
+from c2f_jax.config import ModelConfig, get_config
+from c2f_jax.model import Network
+from c2f_jax.training import checkpointing as ckpt_lib
+from c2f_jax.training import evaluate, steps
+from c2f_jax.training.cache import ScanSet, load_scan_set, parse_sources
+from c2f_jax.training.data import AugmentConfig, PairSampler, TripletSampler, random_view, step_rng
+from c2f_jax.training.metrics_log import MetricsLog, plot_curves
+
+CONFIG_FILE = "config.json"
+
+
+def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
+    return get_config(config.model)
+
+
+def num_pools(model: ModelConfig) -> int:
+    return sum(1 for pool, _, _ in model.encoder.blocks if pool)
+
+
+def record_config(config: ml_collections.ConfigDict, workdir: Path) -> None:
+    """Write ``config.json``, or check that the model of an existing one matches ``config``."""
+    path = workdir / CONFIG_FILE
+    model = ckpt_lib.model_config_to_dict(model_config(config))
+    if path.exists():
+        stored = json.loads(path.read_text()).get("model")
+        if stored != json.loads(json.dumps(model)):
+            diff = sorted(
+                k for k in set(stored or {}) | set(model) if (stored or {}).get(k) != model.get(k)
+            )
+            raise ckpt_lib.CheckpointMismatchError(
+                f"{path}: the workdir was trained with a different model (fields {diff} differ); "
+                f"use a new --workdir or the stored config (run with --workdir alone)"
+            )
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"config": config.to_dict(), "model": model}, indent=2))
+    tmp.replace(path)
+
+
+def load_recorded_config(workdir: str | Path) -> ml_collections.ConfigDict:
+    """The config a workdir was started with (to resume with ``--workdir`` alone)."""
+    path = Path(workdir) / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no recorded config; pass --config to start a new run")
+    return ml_collections.ConfigDict(json.loads(path.read_text())["config"])
+
+
+def _augment(config) -> AugmentConfig:
+    a = config.augment
+    return AugmentConfig(a.yaw_prob, a.sector_prob, tuple(a.sector_deg), a.samples_per_voxel)
+
+
+def _load_sets(config, model: ModelConfig) -> tuple[ScanSet, ScanSet]:
+    d = config.data
+    root = Path(d.cache_dir) if d.cache_dir else None
+    train = load_scan_set(parse_sources(d.train), model.voxel, d.sensor, d.stride, d.limit, root)
+    val = load_scan_set(
+        parse_sources(d.val), model.voxel, d.sensor, d.val_stride, d.val_limit, root
+    )
+    return train, val
+
+
+class _Prefetch:
+    """Builds batches ``make(step)`` for ``range(start, stop)`` in a background thread."""
+
+    def __init__(self, make, start: int, stop: int, depth: int = 2):
+        self._q: queue.Queue = queue.Queue(depth)
+        self._thread = threading.Thread(target=self._run, args=(make, start, stop), daemon=True)
+        self._thread.start()
+
+    def _run(self, make, start, stop):
+        for step in range(start, stop):
+            try:
+                self._q.put((step, make(step), None))
+            except Exception as err:  # noqa: BLE001 -- re-raised in the consumer
+                self._q.put((step, None, err))
+                return
+
+    def get(self):
+        step, batch, err = self._q.get()
+        if err is not None:
+            raise err
+        return step, batch
+
+
+def _check_finite(value: float, stage: int, step: int, workdir: Path) -> None:
+    if not np.isfinite(value):
+        raise FloatingPointError(
+            f"stage {stage}, step {step}: loss is {value}; the last good checkpoint is in {workdir}/stage{stage}/latest"
+        )
+
+
+def _fit(
+    stage: int,
+    cfg,
+    state: dict,
+    step_fn,
+    next_batch,
+    validate,
+    best_key: str,
+    ckpt: ckpt_lib.Checkpointer,
+    log: MetricsLog,
+    workdir: Path,
+    examples_per_step: int,
+    on_step=None,
+    prefetch: bool = False,
+) -> dict:
+    """The shared loop: steps, logging, validation, periodic and best checkpoints."""
+    start, total = int(state["step"]), int(cfg.steps)
+    log.truncate(stage, start)
+    feed = _Prefetch(next_batch, start, total) if prefetch else None
+    bar = tqdm(total=total, initial=start, desc=f"stage {stage}", unit="step", dynamic_ncols=True)
+    tic, window = time.perf_counter(), []
+    deadline = time.time() + 60 * cfg.time_budget_min if cfg.time_budget_min > 0 else None
+    for step in range(start, total):
+        if on_step is not None:
+            on_step(step, state)
+        batch = feed.get()[1] if feed else next_batch(step)
+        state, out = step_fn(state, batch)
+        loss = float(out["loss"])
+        _check_finite(loss, stage, step, workdir)
+        now = time.perf_counter()
+        if step > start:  # the first step includes compilation
+            window.append(now - tic)
+        tic = now
+        recent = window[-20:]
+        rate = examples_per_step * len(recent) / sum(recent) if recent else 0.0
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.4f}", ex_s=f"{rate:.1f}")
+        done = step + 1
+        if done % cfg.log_every == 0 or done == total:
+            log.write(
+                stage=stage,
+                step=done,
+                loss=loss,
+                grad_norm=float(out["grad_norm"]),
+                examples_per_s=rate,
+                time=time.time(),
+            )
+        out_of_time = deadline is not None and time.time() > deadline
+        if out_of_time:
+            bar.write(
+                f"stage {stage}: time budget of {cfg.time_budget_min} min spent at step {done}; stopping"
+            )
+        if done % cfg.eval_every == 0 or done == total or out_of_time:
+            val = validate(state)
+            log.write(
+                stage=stage, step=done, **{f"val_{k}": v for k, v in val.items()}, time=time.time()
+            )
+            bar.write(
+                f"stage {stage} step {done}: " + ", ".join(f"{k}={v:.4f}" for k, v in val.items())
+            )
+            ckpt.save_best(done, state, float(val[best_key]))
+        if done % cfg.ckpt_every == 0 or done == total or out_of_time:
+            ckpt.save(done, state, force=True)
+        if out_of_time:
+            log.write(stage=stage, step=done, stopped_early=True, time=time.time())
+            break
+    bar.close()
+    ckpt.wait()
+    return state
+
+
+def _restore_or_init(ckpt: ckpt_lib.Checkpointer, fresh: dict) -> dict:
+    if ckpt.latest_step() is None:
+        return fresh
+    abstract = jax.eval_shape(lambda: fresh)
+    return ckpt.restore(abstract)
+
+
+def _best_params(ckpt: ckpt_lib.Checkpointer, template: dict) -> dict:
+    """Params of the best checkpoint (falling back to the latest) of a finished stage."""
+    abstract = jax.eval_shape(lambda: template)
+    which = "best" if ckpt.best()[0] is not None else "latest"
+    return ckpt.restore(abstract, which=which)["params"]
+
+
+def export_path(text: str) -> Path | None:
+    """``"pretrained:<name>"`` -> the package's ``pretrained/<name>``; other text is a folder."""
+    if not text:
+        return None
+    if text.startswith("pretrained:"):
+        return ckpt_lib.PRETRAINED_ROOT / text.split(":", 1)[1]
+    return Path(text)
+
+
+def _export(config, model: ModelConfig, params: dict, meta: dict) -> None:
+    target = export_path(config.export_dir)
+    if target is not None:
+        meta = {**meta, "config": config.to_dict()}
+        ckpt_lib.export_pretrained(target, model, params, meta, config.get("export_dtype", "float16") or None)
+
+
+def run_stage1(
+    config, model, net, params, train: ScanSet, val: ScanSet, workdir: Path, log: MetricsLog
+) -> tuple[dict, dict]:
+    c = config.stage1
+    tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
+    fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[1], config.seed)
+    sampler = PairSampler(
+        train,
+        model.voxel,
+        num_pools(model),
+        c.max_distance,
+        c.far_fraction,
+        radius=c.radius,
+        augment=_augment(config),
+    )
+    val_sampler = PairSampler(
+        val, model.voxel, num_pools(model), c.max_distance, c.far_fraction, radius=c.radius
+    )
+    val_pairs = val_sampler.fixed_pairs(config.seed, c.val_pairs)
+    tic = time.time()
+    with ckpt_lib.Checkpointer(workdir / "stage1", max_to_keep=c.keep) as ckpt:
+        state = _restore_or_init(ckpt, fresh)
+        state = _fit(
+            1,
+            c,
+            state,
+            steps.make_stage1_step(net, tx, c.per_sample_weights),
+            lambda s: sampler.batch(config.seed, s, c.batch_size),
+            lambda st: evaluate.overlap_validation(net, st["params"], val_sampler, val_pairs),
+            "iou",
+            ckpt,
+            log,
+            workdir,
+            c.batch_size,
+            prefetch=True,
+        )
+        best_step, best_iou = ckpt.best()
+        best = _best_params(ckpt, fresh)
+    summary = {
+        "stage": 1,
+        "best_step": best_step,
+        "best_val_iou": best_iou,
+        "wall_s": time.time() - tic,
+    }
+    _export(config, model, best, summary)
+    return best, summary
+
+
+def _feature_cache(
+    net,
+    params,
+    scans: ScanSet,
+    path: Path,
+    views: int,
+    voxel,
+    aug: AugmentConfig,
+    seed: int,
+    chunk: int = 8,
+) -> np.ndarray:
+    """Frozen-encoder features ``[V, N, h, w, C]`` float16 of ``scans`` (view 0 plain, others augmented)."""
+    h, w, ch = net.config.feature_shape
+    meta_path = path.with_suffix(".json")
+    digest = float(sum(float(np.sum(np.abs(x))) for x in jax.tree.leaves(params["encoder"])))
+    meta = {"n": len(scans), "views": views, "encoder_l1": digest}
+    if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == meta:
+        return np.load(path, mmap_mode="r")
+    out = np.lib.format.open_memmap(
+        path.with_suffix(".tmp.npy"), "w+", np.float16, (views, len(scans), h, w, ch)
+    )
+    for v in range(views):
+        rng = step_rng(seed, 3, v)
+        for s in tqdm(
+            range(0, len(scans), chunk),
+            desc=f"features {path.stem} view {v}",
+            unit="batch",
+            leave=False,
+        ):
+            bev = scans.bev(np.arange(s, min(s + chunk, len(scans))))
+            if v:
+                bev = np.stack([random_view(b, voxel, rng, aug)[0] for b in bev])
+            feat = evaluate.padded_map(lambda b: net.encode(params, b), bev, chunk)
+            out[v, s : s + len(bev)] = feat.astype(np.float16)
+    out.flush()
+    del out
+    path.with_suffix(".tmp.npy").replace(path)
+    meta_path.write_text(json.dumps(meta))
+    return np.load(path, mmap_mode="r")
+
+
+def run_stage2(
+    config, model, net, params, train: ScanSet, val: ScanSet, workdir: Path, log: MetricsLog
+) -> tuple[dict, dict]:
+    c = config.stage2
+    if c.ckpt_every % c.mine_every:
+        raise ValueError(
+            f"stage2.ckpt_every ({c.ckpt_every}) must be a multiple of stage2.mine_every ({c.mine_every}) for exact resumes"
+        )
+    tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
+    fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[2], config.seed + 2)
+    folder = workdir / "stage2"
+    folder.mkdir(parents=True, exist_ok=True)
+    tic = time.time()
+    train = train.subset(np.arange(0, len(train), max(1, c.scan_stride)))
+    feats = np.array(
+        _feature_cache(
+            net,
+            params,
+            train,
+            folder / "features_train.npy",
+            c.feature_views,
+            model.voxel,
+            _augment(config),
+            config.seed,
+        )
+    )
+    val_feats = _feature_cache(
+        net, params, val, folder / "features_val.npy", 1, model.voxel, _augment(config), config.seed
+    )[0]
+    sampler = TripletSampler(
+        train,
+        c.pos_radius,
+        c.neg_radius,
+        c.positives,
+        c.negatives,
+        revisit_gap=c.revisit_gap,
+        hard_fraction=c.hard_fraction,
+        mine_pool=c.mine_pool,
+    )
+
+    def mine(step: int, state: dict) -> None:
+        if c.hard_fraction > 0 and step % c.mine_every == 0 and step >= c.mine_after:
+            sampler.set_descriptors(evaluate.descriptors(net, state["params"], feats[0]))
+
+    def next_batch(step: int) -> np.ndarray:
+        idx = sampler.batch(config.seed, step, c.batch_size)
+        view = step_rng(config.seed, 4, step).integers(feats.shape[0], size=idx.shape)
+        return feats[view, idx]
+
+    def validate(state: dict) -> dict:
+        desc = evaluate.descriptors(net, state["params"], val_feats)
+        return {"recall1": evaluate.recall_at_1(desc, val, radius=c.pos_radius)}
+
+    with ckpt_lib.Checkpointer(folder, max_to_keep=c.keep) as ckpt:
+        state = _restore_or_init(ckpt, fresh)
+        step_fn = steps.make_stage2_step(
+            net, tx, c.positives, c.margin, c.reduce_negatives, c.positive
+        )
+        state = _fit(
+            2,
+            c,
+            state,
+            step_fn,
+            next_batch,
+            validate,
+            "recall1",
+            ckpt,
+            log,
+            workdir,
+            c.batch_size,
+            on_step=mine,
+        )
+        best_step, best_recall = ckpt.best()
+        best = _best_params(ckpt, fresh)
+    summary = {
+        "stage": 2,
+        "best_step": best_step,
+        "best_val_recall1": best_recall,
+        "wall_s": time.time() - tic,
+    }
+    _export(config, model, best, summary)
+    return best, summary
+
+
+def _initial_params(config, model: ModelConfig, net: Network) -> dict:
+    if config.init_from:
+        loaded_model, params = ckpt_lib.load_pretrained(config.init_from)
+        if loaded_model != model:
+            raise ckpt_lib.CheckpointMismatchError(
+                f"{config.init_from}: weights are for model {loaded_model.name!r}, config asks for {model.name!r}"
+            )
+        return params
+    return net.init(jax.random.PRNGKey(config.seed))
+
+
+def export_best(
+    workdir: str | Path, target: str | Path | None = None, stage: int | None = None
+) -> Path:
+    """Export the best checkpoint of a run (its last stage with one, or ``stage``) as pretrained weights.
+
+    ``target`` defaults to the run's ``export_dir``. Works while the run is still training.
+    """
+    workdir = Path(workdir).expanduser().resolve()
+    config = load_recorded_config(workdir)
+    model = model_config(config)
+    stages = [stage] if stage else [2, 1]
+    for s in stages:
+        folder = workdir / f"stage{s}"
+        if not (folder / "best.json").exists():
+            continue
+        c = config[f"stage{s}"]
+        tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
+        abstract = jax.eval_shape(Network(model).init, jax.random.PRNGKey(0))
+        template = jax.eval_shape(
+            lambda p: steps.init_state(p, tx, steps.STAGE_TRAINABLE[s], 0), abstract
+        )  # noqa: B023
+        with ckpt_lib.Checkpointer(folder) as ckpt:
+            best_step, best_value = ckpt.best()
+            params = ckpt.restore(template, which="best")["params"]
+        out = export_path(str(target)) if target else export_path(config.export_dir)
+        if out is None:
+            raise ValueError(f"{workdir}: no export target given and the config has no export_dir")
+        meta = {
+            "stage": s,
+            "best_step": best_step,
+            "best_value": best_value,
+            "workdir": str(workdir),
+            "config": config.to_dict(),
+        }
+        return ckpt_lib.export_pretrained(
+            out, model, params, meta, config.get("export_dtype", "float16") or None
+        )
+    raise FileNotFoundError(
+        f"{workdir}: no stage with a best checkpoint (stage1/best.json, stage2/best.json)"
+    )
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -> dict[str, Any]:
+    """Run the configured stages in ``workdir`` (resuming whatever is there); returns stage summaries."""
+    workdir = Path(workdir).expanduser().resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    record_config(config, workdir)
+    model = model_config(config)
+    net = Network(model)
+    train, val = _load_sets(config, model)
+    log = MetricsLog(workdir / "metrics.jsonl")
+    params = _initial_params(config, model, net)
+    stages = {int(s) for s in str(config.stages).split(",") if s.strip()}
+    results: dict[str, Any] = {"train_scans": len(train), "val_scans": len(val)}
+    try:
+        if 1 in stages:
+            params, results["stage1"] = run_stage1(
+                config, model, net, params, train, val, workdir, log
+            )
+        elif (workdir / "stage1" / "best.json").exists():
+            with ckpt_lib.Checkpointer(workdir / "stage1") as ckpt:
+                tx = steps.make_optimizer(1.0, 2, 1, 0.0, 1.0)
+                params = _best_params(
+                    ckpt, steps.init_state(params, tx, steps.STAGE_TRAINABLE[1], config.seed)
+                )
+        if 2 in stages:
+            params, results["stage2"] = run_stage2(
+                config, model, net, params, train, val, workdir, log
+            )
+    finally:
+        if log.rows():
+            plot_curves(log, workdir / "curves.png")
+    (workdir / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    return results

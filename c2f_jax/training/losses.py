@@ -1,0 +1,66 @@
+"""Training losses: weighted per-cell BCE for the overlap head, lazy triplet for descriptors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+
+def weighted_bce(
+    logits: jax.Array,
+    labels: jax.Array,
+    mask: jax.Array,
+    floor: float = 0.1,
+    per_sample: bool = False,
+) -> jax.Array:
+    """Class-balanced binary cross-entropy over the masked cells of ``[B, h, w]`` maps.
+
+    With ``p`` the positive fraction of the valid cells (of the whole batch, or of each map when
+    ``per_sample``), positives weigh ``max(1 - p, floor)`` and negatives ``max(p, floor)``.
+    Returns the weighted mean over all valid cells (scalar).
+    """
+    mask = mask.astype(jnp.float32)
+    labels = labels.astype(jnp.float32)
+    axes = tuple(range(1 if per_sample else 0, logits.ndim))
+    valid = jnp.maximum(jnp.sum(mask, axis=axes, keepdims=True), 1.0)
+    p = jnp.sum(labels * mask, axis=axes, keepdims=True) / valid
+    weight = jnp.where(labels > 0.5, jnp.maximum(1.0 - p, floor), jnp.maximum(p, floor))
+    bce = optax.sigmoid_binary_cross_entropy(logits.astype(jnp.float32), labels)
+    return jnp.sum(weight * bce * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def squared_distance(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Squared Euclidean distance of ``a`` ``[B, D]`` to each of ``b`` ``[B, K, D]`` -> ``[B, K]``."""
+    return jnp.sum((a[:, None, :] - b) ** 2, axis=-1)
+
+
+def lazy_triplet(
+    query: jax.Array,
+    positives: jax.Array,
+    negatives: jax.Array,
+    margin: float = 0.3,
+    reduce_negatives: str = "max",
+    positive: str = "hardest",
+) -> jax.Array:
+    """Lazy triplet loss (mean over the batch).
+
+    ``query`` ``[B, D]``, ``positives`` ``[B, P, D]``, ``negatives`` ``[B, N, D]``. The positive
+    term is the largest (``hardest``) or smallest (``best``) query-positive squared distance;
+    hinge ``[margin + d_pos - d_neg]_+`` is reduced over negatives by ``max`` (lazy) or ``sum``.
+    """
+    d_pos = squared_distance(query, positives)
+    if positive == "hardest":
+        d_pos = jnp.max(d_pos, axis=1)
+    elif positive == "best":
+        d_pos = jnp.min(d_pos, axis=1)
+    else:
+        raise ValueError(f"positive must be 'hardest' or 'best', got {positive!r}")
+    hinge = jax.nn.relu(margin + d_pos[:, None] - squared_distance(query, negatives))
+    if reduce_negatives == "max":
+        per_query = jnp.max(hinge, axis=1)
+    elif reduce_negatives == "sum":
+        per_query = jnp.sum(hinge, axis=1)
+    else:
+        raise ValueError(f"reduce_negatives must be 'max' or 'sum', got {reduce_negatives!r}")
+    return jnp.mean(per_query)

@@ -1,0 +1,75 @@
+"""Metrics to a JSONL file in the workdir, and a PNG of the training curves."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+
+class MetricsLog:
+    """Append-only JSONL of ``{"stage", "step", ...}`` rows."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def rows(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+
+    def truncate(self, stage: int, step: int) -> None:
+        """Forget rows of ``stage`` after ``step`` (a resumed run logs them again)."""
+        keep = [r for r in self.rows() if not (r.get("stage") == stage and r.get("step", 0) > step)]
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in keep))
+        tmp.replace(self.path)
+
+    def write(self, **row: Any) -> None:
+        clean = {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in row.items()
+        }
+        with self.path.open("a") as f:
+            f.write(json.dumps(clean) + "\n")
+
+
+def plot_curves(log: MetricsLog, path: str | Path) -> Path:
+    """Stage-1 loss and validation IoU, stage-2 loss and validation Recall@1, as one PNG."""
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = log.rows()
+    panels = [
+        (1, "loss", "stage 1: weighted BCE"),
+        (1, "val_iou", "stage 1: validation IoU"),
+        (2, "loss", "stage 2: triplet loss"),
+        (2, "val_recall1", "stage 2: validation Recall@1"),
+    ]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    for ax, (stage, key, title) in zip(axes, panels):
+        pts = [
+            (r["step"], r[key]) for r in rows if r.get("stage") == stage and r.get(key) is not None
+        ]
+        if pts:
+            xs, ys = (np.asarray(v, float) for v in zip(*pts))
+            if key.startswith("val"):
+                ax.plot(xs, ys, marker=".")
+            else:
+                ax.plot(xs, ys, alpha=0.3)
+                k = min(20, len(ys))
+                ax.plot(xs[k - 1 :], np.convolve(ys, np.ones(k) / k, mode="valid"), label=f"mean of {k}")
+                ax.legend(loc="upper right")
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

@@ -1,0 +1,142 @@
+"""Jitted train steps and optimizers of the two stages; the state is a plain pytree.
+
+``state = {"step": int32[], "params": {"encoder", "descriptor", "overlap"}, "opt_state", "rng"}``;
+only the networks named in ``trainable`` get gradients and optimizer slots.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from c2f_jax.model import Network
+from c2f_jax.training.losses import lazy_triplet, weighted_bce
+
+STAGE_TRAINABLE = {1: ("encoder", "overlap"), 2: ("descriptor",)}
+
+
+def make_optimizer(
+    lr: float, steps: int, warmup: int, weight_decay: float, clip: float
+) -> optax.GradientTransformation:
+    """AdamW on a warmup + cosine schedule, after global-norm clipping."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=lr * 0.01,
+        peak_value=lr,
+        warmup_steps=max(1, warmup),
+        decay_steps=max(steps, warmup + 1),
+        end_value=lr * 0.01,
+    )
+    return optax.chain(
+        optax.clip_by_global_norm(clip), optax.adamw(schedule, weight_decay=weight_decay)
+    )
+
+
+def _split(params: dict, trainable: tuple[str, ...]) -> tuple[dict, dict]:
+    return {k: params[k] for k in trainable}, {
+        k: v for k, v in params.items() if k not in trainable
+    }
+
+
+def init_state(
+    params: dict, tx: optax.GradientTransformation, trainable: tuple[str, ...], seed: int
+) -> dict[str, Any]:
+    """A fresh state over a copy of ``params`` (the steps donate their state)."""
+    params = jax.tree.map(jnp.copy, params)
+    train, _ = _split(params, trainable)
+    return {
+        "step": jnp.zeros((), jnp.int32),
+        "params": params,
+        "opt_state": tx.init(train),
+        "rng": jax.random.PRNGKey(seed),
+    }
+
+
+def _apply(
+    state: dict, grads: dict, tx: optax.GradientTransformation, trainable: tuple[str, ...]
+) -> dict:
+    train, frozen = _split(state["params"], trainable)
+    updates, opt_state = tx.update(grads, state["opt_state"], train)
+    train = optax.apply_updates(train, updates)
+    return {
+        "step": state["step"] + 1,
+        "params": {**frozen, **train},
+        "opt_state": opt_state,
+        "rng": jax.random.fold_in(state["rng"], state["step"]),
+    }
+
+
+def overlap_loss(net: Network, params: dict, batch: dict, per_sample: bool = False):
+    """Weighted BCE of both sides of the pairs in ``batch``; returns ``(loss, (logits_p, logits_q))``."""
+    b = batch["bev_p"].shape[0]
+    feat = net.apply_encode(params, jnp.concatenate([batch["bev_p"], batch["bev_q"]]))
+    lp, lq = net.apply_overlap_logits(params, feat[:b], feat[b:], batch["mask_p"], batch["mask_q"])
+    loss = 0.5 * (
+        weighted_bce(lp, batch["gt_p"], batch["mask_p"], per_sample=per_sample)
+        + weighted_bce(lq, batch["gt_q"], batch["mask_q"], per_sample=per_sample)
+    )
+    return loss, (lp, lq)
+
+
+def make_stage1_step(net: Network, tx: optax.GradientTransformation, per_sample: bool = False):
+    trainable = STAGE_TRAINABLE[1]
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def step(state: dict, batch: dict):
+        def loss_fn(train):
+            _, frozen = _split(state["params"], trainable)
+            return overlap_loss(net, {**frozen, **train}, batch, per_sample)
+
+        train, _ = _split(state["params"], trainable)
+        (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(train)
+        return _apply(state, grads, tx, trainable), {
+            "loss": loss,
+            "grad_norm": optax.global_norm(grads),
+        }
+
+    return step
+
+
+def triplet_loss(net: Network, params: dict, feats: jax.Array, num_pos: int, **kwargs) -> jax.Array:
+    """Lazy triplet on cached features ``[B, 1 + P + N, h, w, C]`` (query, positives, negatives)."""
+    b, m = feats.shape[:2]
+    desc = net.apply_describe(params, feats.reshape(b * m, *feats.shape[2:]).astype(jnp.float32))
+    desc = desc.reshape(b, m, -1)
+    return lazy_triplet(desc[:, 0], desc[:, 1 : 1 + num_pos], desc[:, 1 + num_pos :], **kwargs)
+
+
+def make_stage2_step(
+    net: Network,
+    tx: optax.GradientTransformation,
+    num_pos: int,
+    margin: float = 0.3,
+    reduce_negatives: str = "max",
+    positive: str = "hardest",
+):
+    trainable = STAGE_TRAINABLE[2]
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def step(state: dict, feats: jax.Array):
+        def loss_fn(train):
+            _, frozen = _split(state["params"], trainable)
+            return triplet_loss(
+                net,
+                {**frozen, **train},
+                feats,
+                num_pos,
+                margin=margin,
+                reduce_negatives=reduce_negatives,
+                positive=positive,
+            )
+
+        train, _ = _split(state["params"], trainable)
+        loss, grads = jax.value_and_grad(loss_fn)(train)
+        return _apply(state, grads, tx, trainable), {
+            "loss": loss,
+            "grad_norm": optax.global_norm(grads),
+        }
+
+    return step

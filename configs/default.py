@@ -1,0 +1,88 @@
+"""Default training config: the ``small`` model on the simulator's training split.
+
+    python train.py --config=configs/default.py --workdir=.cache/runs/default
+
+Stage 1 trains the encoder + overlap head on scan pairs (weighted BCE on per-cell overlap maps),
+stage 2 the descriptor head on frozen-encoder features (lazy triplet). Training worlds and
+trajectories are disjoint from the evaluation split (KITTI 00/02/05/06/07, seeds < 1000).
+"""
+
+import ml_collections
+
+TRAIN_SOURCES = ",".join(
+    ["sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002"]
+    + [f"sim:{seq}:{1010 + i}" for i, seq in enumerate(("01", "03", "04", "09", "10"))]
+)
+VAL_SOURCES = "sim:proc1900:1900"
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.model = "small"
+    c.seed = 0
+    c.stages = "1,2"
+    c.init_from = ""  # pretrained name or folder to start from (instead of a fresh init)
+    c.export_dir = ""  # where each stage's best weights are exported (load_pretrained layout)
+    c.export_dtype = "float16"  # storage dtype of exported weights ("" keeps float32)
+
+    c.data = ml_collections.ConfigDict()
+    c.data.sensor = "hdl64"
+    c.data.train = TRAIN_SOURCES
+    c.data.val = VAL_SOURCES
+    c.data.stride = 5  # keep every 5th scan of each source (~4.5 m apart on procedural routes)
+    c.data.limit = 0  # at most this many cached scans per source (0: all)
+    c.data.val_stride = 10
+    c.data.val_limit = 0
+    c.data.cache_dir = ""  # default: c2f_jax.paths.cache_dir() / "training"
+
+    c.augment = ml_collections.ConfigDict()
+    c.augment.yaw_prob = 0.8
+    c.augment.sector_prob = 0.3
+    c.augment.sector_deg = (30.0, 90.0)
+    c.augment.samples_per_voxel = 2
+
+    c.stage1 = ml_collections.ConfigDict()
+    c.stage1.steps = 2000
+    c.stage1.batch_size = 4  # pairs
+    c.stage1.lr = 1e-3
+    c.stage1.warmup = 50
+    c.stage1.weight_decay = 1e-4
+    c.stage1.clip = 1.0
+    c.stage1.max_distance = 60.0
+    c.stage1.far_fraction = 0.2  # share of pairs with no overlap at all (all-negative maps)
+    c.stage1.radius = 1  # cells
+    c.stage1.per_sample_weights = False  # positive fraction p per map instead of per batch
+    c.stage1.val_pairs = 48
+    c.stage1.log_every = 5
+    c.stage1.eval_every = 100
+    c.stage1.ckpt_every = 50
+    c.stage1.keep = 2
+    c.stage1.time_budget_min = 0.0  # > 0: stop the stage (checkpointed) after this many minutes
+
+    c.stage2 = ml_collections.ConfigDict()
+    c.stage2.steps = 1500
+    c.stage2.batch_size = 4  # queries (each with 2 positives and 10 negatives)
+    c.stage2.lr = 5e-4
+    c.stage2.warmup = 50
+    c.stage2.weight_decay = 1e-4
+    c.stage2.clip = 1.0
+    c.stage2.margin = 0.3
+    c.stage2.pos_radius = 10.0
+    c.stage2.neg_radius = 50.0
+    c.stage2.positives = 2
+    c.stage2.negatives = 10
+    c.stage2.positive = "hardest"  # or "best"
+    c.stage2.reduce_negatives = "max"  # lazy triplet; "sum" for the sum-over-negatives variant
+    c.stage2.revisit_gap = 50  # source frames: a positive farther in time is a true revisit
+    c.stage2.hard_fraction = 0.5
+    c.stage2.mine_pool = 50
+    c.stage2.mine_every = 50
+    c.stage2.mine_after = 50
+    c.stage2.feature_views = 1  # cached encoder views per scan (view >= 1: random yaw / occlusion)
+    c.stage2.log_every = 5
+    c.stage2.eval_every = 100
+    c.stage2.ckpt_every = 50
+    c.stage2.keep = 2
+    c.stage2.time_budget_min = 0.0
+    c.stage2.scan_stride = 1  # stage 2 uses every n-th cached training scan (feature cache size)
+    return c

@@ -1,0 +1,28 @@
+"""The shipped ``small`` model: the run that produced c2f_jax/pretrained/small/.
+
+    python train.py --config=configs/small.py --workdir=.cache/runs/small
+
+Sized for about an hour on a shared 2-core CPU (stage 1 ~30 min, stage 2 ~25 min with its
+feature cache); each stage exports its best weights to c2f_jax/pretrained/small/ when it ends.
+See c2f_jax/pretrained/small/TRAINING.md for the measured curves.
+"""
+
+from configs import default
+
+
+def get_config():
+    c = default.get_config()
+    c.model = "small"
+    c.export_dir = "pretrained:small"
+    c.augment.yaw_prob = 0.3  # the overlap head learns far faster on mostly native orientations
+    s1, s2 = c.stage1, c.stage2
+    s1.far_fraction = 0.5  # half the pairs share no place: forces the head to use the partner
+    s1.steps, s1.batch_size, s1.warmup = 1200, 4, 50
+    s1.val_pairs, s1.eval_every, s1.ckpt_every = 48, 100, 50
+    s1.time_budget_min = 30.0
+    s2.steps, s2.batch_size, s2.warmup, s2.lr = 1000, 4, 50, 1e-3
+    s2.scan_stride = 2
+    s2.reduce_negatives = "sum"  # the lazy (max) form stalls at loss = margin from this init
+    s2.eval_every, s2.ckpt_every, s2.mine_every, s2.mine_after = 100, 50, 50, 50
+    s2.time_budget_min = 25.0
+    return c

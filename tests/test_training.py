@@ -1,0 +1,202 @@
+"""Unit tests of the training pieces: ground truth, losses, sampling, weight export."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from c2f_jax.config import get_config
+from c2f_jax.model import Network
+from c2f_jax.training import checkpointing
+from c2f_jax.training.cache import augment_bev, load_scan_set
+from c2f_jax.training.data import AugmentConfig, PairSampler, TripletSampler
+from c2f_jax.training.losses import lazy_triplet, weighted_bce
+from c2f_jax.training.supervision import (
+    feature_occupancy,
+    overlap_ground_truth,
+    planar_relative_pose,
+    yaw_matrix,
+)
+from c2f_jax.training.synthetic import SyntheticSequence
+from c2f_jax.voxelize import voxelize_numpy
+
+TINY = get_config("tiny")
+SMALL = get_config("small")
+
+
+def _pools(config):
+    return sum(1 for p, _, _ in config.encoder.blocks if p)
+
+
+def _bev(points, config=SMALL):
+    return voxelize_numpy(points, config.voxel)
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return SyntheticSequence(num_scans=60, seed=3, spacing=4.0, density=400)
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory, seq):
+    root = tmp_path_factory.mktemp("cache")
+    return load_scan_set(["synthetic:3:60", "synthetic:4:30"], SMALL.voxel, root=root)
+
+
+def test_feature_occupancy_matches_network_mask():
+    net = Network(TINY)
+    rng = np.random.default_rng(0)
+    bev = (rng.random((2, *TINY.voxel.shape)) < 0.01).astype(np.uint8)
+    ours = feature_occupancy(bev, _pools(TINY))
+    theirs = np.asarray(net.feature_mask(bev))
+    np.testing.assert_array_equal(ours, theirs)
+
+
+def test_gt_of_scan_with_itself_is_all_positive(seq):
+    occ = feature_occupancy(_bev(seq[5].points), _pools(SMALL))
+    rel = planar_relative_pose(seq.poses[5], seq.poses[5])
+    np.testing.assert_allclose(rel, np.eye(3), atol=1e-9)
+    gt_p, gt_q = overlap_ground_truth(occ, occ, rel, SMALL.voxel)
+    assert occ.sum() > 20
+    np.testing.assert_array_equal(gt_p, occ)
+    np.testing.assert_array_equal(gt_q, occ)
+
+
+def test_gt_of_far_apart_scans_is_all_negative(seq):
+    i, j = 0, 29
+    assert np.linalg.norm(seq.positions_2d[i] - seq.positions_2d[j]) > 110
+    pools = _pools(SMALL)
+    occ_p, occ_q = (feature_occupancy(_bev(seq[k].points), pools) for k in (i, j))
+    gt_p, gt_q = overlap_ground_truth(
+        occ_p, occ_q, planar_relative_pose(seq.poses[i], seq.poses[j]), SMALL.voxel
+    )
+    assert occ_p.any() and occ_q.any()
+    assert not gt_p.any() and not gt_q.any()
+
+
+def test_gt_partial_overlap_follows_the_pose(seq):
+    """Scans 40 m apart: cells ahead of P overlap Q, cells behind do not; symmetric counts are sane."""
+    pools = _pools(SMALL)
+    i, j = 10, 20
+    occ_p, occ_q = (feature_occupancy(_bev(seq[k].points), pools) for k in (i, j))
+    gt_p, gt_q = overlap_ground_truth(
+        occ_p, occ_q, planar_relative_pose(seq.poses[i], seq.poses[j]), SMALL.voxel
+    )
+    h = occ_p.shape[0]
+    assert 0 < gt_p.sum() < occ_p.sum()
+    # Q is 40 m ahead of P (along +x): P's rearmost rows cannot see Q's crop.
+    assert not gt_p[: h // 10].any()
+    assert not gt_q[-h // 10 :].any()
+
+
+def test_gt_rotated_copy_is_positive_under_the_rotation(seq):
+    """A scan and its yaw-rotated copy overlap wherever both are occupied near the same place."""
+    bev = _bev(seq[8].points)
+    rng = np.random.default_rng(1)
+    yaw = 1.1
+    rotated = augment_bev(bev, SMALL.voxel, rng, yaw, samples_per_voxel=3)
+    pools = _pools(SMALL)
+    occ_p, occ_q = feature_occupancy(bev, pools), feature_occupancy(rotated, pools)
+    gt_p, _ = overlap_ground_truth(occ_p, occ_q, yaw_matrix(yaw), SMALL.voxel)
+    wrong, _ = overlap_ground_truth(occ_p, occ_q, yaw_matrix(yaw + np.pi / 2), SMALL.voxel)
+    assert gt_p.sum() > 0.8 * occ_p.sum()
+    assert wrong.sum() < gt_p.sum()
+
+
+def test_weighted_bce_weights_and_mask():
+    labels = jnp.array([[1.0, 0.0, 0.0, 0.0]])
+    mask = jnp.array([[True, True, True, False]])
+    logits = jnp.zeros((1, 4))
+    p = 1 / 3
+    expected = (max(1 - p, 0.1) + 2 * max(p, 0.1)) * np.log(2) / 3
+    np.testing.assert_allclose(weighted_bce(logits, labels, mask), expected, rtol=1e-5)
+    # the masked-out cell cannot change the loss
+    moved = logits.at[0, 3].set(50.0)
+    np.testing.assert_allclose(weighted_bce(moved, labels, mask), expected, rtol=1e-5)
+    # confident and right is cheaper than unsure
+    right = jnp.array([[8.0, -8.0, -8.0, 0.0]])
+    assert weighted_bce(right, labels, mask) < 0.01
+
+
+def test_lazy_triplet_values():
+    q = jnp.array([[1.0, 0.0]])
+    pos = jnp.array([[[1.0, 0.0], [0.0, 1.0]]])  # squared distances 0 and 2
+    neg = jnp.array([[[-1.0, 0.0], [0.0, 1.0]]])  # squared distances 4 and 2
+    # hardest positive d=2: hinges [0.3+2-4]+=0, [0.3+2-2]+=0.3
+    np.testing.assert_allclose(lazy_triplet(q, pos, neg, 0.3), 0.3, rtol=1e-6)
+    np.testing.assert_allclose(
+        lazy_triplet(q, pos, neg, 0.3, reduce_negatives="sum"), 0.3, rtol=1e-6
+    )
+    # best positive d=0: hinges 0 and 0
+    np.testing.assert_allclose(lazy_triplet(q, pos, neg, 0.3, positive="best"), 0.0, atol=1e-7)
+    neg2 = jnp.array([[[0.0, 1.0], [0.0, 1.0]]])
+    np.testing.assert_allclose(
+        lazy_triplet(q, pos, neg2, 0.3, reduce_negatives="sum"), 0.6, rtol=1e-6
+    )
+    with pytest.raises(ValueError, match="reduce_negatives"):
+        lazy_triplet(q, pos, neg, reduce_negatives="mean")
+
+
+def test_pair_batches_are_deterministic_and_consistent(scans):
+    sampler = PairSampler(scans, SMALL.voxel, _pools(SMALL), augment=AugmentConfig())
+    a, b = sampler.batch(7, 3, 3), sampler.batch(7, 3, 3)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert a["bev_p"].shape == (3, *SMALL.voxel.shape)
+    assert a["gt_p"].shape == (3, *SMALL.feature_shape[:2])
+    assert not (a["gt_p"] & ~a["mask_p"]).any()
+    c = sampler.batch(7, 4, 3)
+    assert any(not np.array_equal(a[k], c[k]) for k in a)
+
+
+def test_pair_sampler_respects_distance(scans):
+    sampler = PairSampler(scans, SMALL.voxel, _pools(SMALL), max_distance=60.0, far_fraction=0.0)
+    pairs = sampler.draw_indices(np.random.default_rng(0), 200)
+    for i, j in pairs:
+        assert scans.seq[i] == scans.seq[j]
+        assert np.linalg.norm(scans.positions[i] - scans.positions[j]) < 60.0
+
+
+def test_triplets_have_true_revisits_and_far_negatives(scans):
+    sampler = TripletSampler(scans, revisit_gap=10, revisit_query_fraction=1.0)
+    batch = sampler.batch(0, 0, 16)
+    assert batch.shape == (16, 13)
+    pos, frames = scans.positions, scans.frames
+    for row in batch:
+        q, p, n = row[0], row[1:3], row[3:]
+        assert np.all(scans.seq[p] == scans.seq[q])
+        assert np.all(np.linalg.norm(pos[p] - pos[q], axis=1) < 10.0)
+        assert np.any(np.abs(frames[p] - frames[q]) > 10), "no revisit positive"
+        far = np.linalg.norm(pos[n] - pos[q], axis=1) > 50.0
+        assert np.all(far | (scans.seq[n] != scans.seq[q]))
+
+
+def test_hard_negative_mining_picks_close_descriptors(scans):
+    sampler = TripletSampler(scans, hard_fraction=1.0, mine_pool=3)
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(len(scans), 8)).astype(np.float32)
+    sampler.set_descriptors(desc)
+    row = sampler.batch(1, 0, 1)[0]
+    q, negs = row[0], row[3:]
+    candidates = np.flatnonzero(sampler._is_negative(q))
+    d = np.sum((desc[candidates] - desc[q]) ** 2, axis=1)
+    closest = set(candidates[np.argsort(d)[:3]])
+    assert set(negs) <= closest
+
+
+def test_pretrained_export_round_trip(tmp_path):
+    net = Network(TINY)
+    params = net.init(jax.random.key(1))
+    checkpointing.export_pretrained(tmp_path / "tiny", TINY, params, {"note": "test"})
+    config, loaded = checkpointing.load_pretrained(str(tmp_path / "tiny"))
+    assert config == TINY
+    jax.tree.map(np.testing.assert_array_equal, params, loaded)
+    with pytest.raises(FileNotFoundError, match="no pretrained weights"):
+        checkpointing.load_pretrained("nope", root=tmp_path)
+
+
+def test_pretrained_mismatch_is_a_clear_error(tmp_path):
+    params = Network(TINY).init(jax.random.key(1))
+    checkpointing.export_pretrained(tmp_path / "w", SMALL, params)
+    with pytest.raises(checkpointing.CheckpointMismatchError, match="params.npz"):
+        checkpointing.load_pretrained(str(tmp_path / "w"))
