@@ -71,9 +71,13 @@ def main() -> None:
         "backend": jax.default_backend(),
     }
     print(f"voxelize {args.points} points -> {config.shape} ({figures['occupied_cells']} occupied)")
-    print(f"  jax   median {figures['jax_median_ms']:.3f} ms  p90 {figures['jax_p90_ms']:.3f} ms  (compile {compile_ms:.0f} ms)")
+    print(
+        f"  jax   median {figures['jax_median_ms']:.3f} ms  p90 {figures['jax_p90_ms']:.3f} ms  (compile {compile_ms:.0f} ms)"
+    )
     print(f"  numpy median {figures['numpy_median_ms']:.3f} ms")
-    print(f"  ratio numpy/jax = {figures['speedup_vs_numpy']}x; bar <= 2 ms: {'met' if figures['jax_median_ms'] <= 2 else 'MISSED'}")
+    print(
+        f"  ratio numpy/jax = {figures['speedup_vs_numpy']}x; bar <= 2 ms: {'met' if figures['jax_median_ms'] <= 2 else 'MISSED'}"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(figures, f, indent=2)

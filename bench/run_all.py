@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import platform
 import time
 import warnings
@@ -33,6 +32,7 @@ import numpy as np
 from c2f_jax import metrics
 from c2f_jax.evaluation import EvalConfig, evaluate
 from c2f_jax.paths import cache_dir
+from c2f_jax.report import jsonable
 
 SEQUENCES = ("00", "02", "05", "06", "07", "08")
 QUICK_SEQUENCES = ("00", "07")
@@ -309,25 +309,11 @@ def main() -> None:
     report["notes"].append(f"Wall time of this run: {report['wall_s'] / 60:.1f} min.")
     for run in runs.values():
         run.pop("runtime_rows")
-    (args.out / "run_all.json").write_text(json.dumps(_jsonable(report), indent=1))
-    md = tables(json.loads(json.dumps(_jsonable(report))))
+    (args.out / "run_all.json").write_text(json.dumps(jsonable(report), indent=1))
+    md = tables(json.loads(json.dumps(jsonable(report))))
     (args.out / "run_all.md").write_text(md)
     print(md)
     print(f"wrote {args.out / 'run_all.json'} and {args.out / 'run_all.md'}")
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(value) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    return value
 
 
 if __name__ == "__main__":

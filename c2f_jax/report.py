@@ -197,7 +197,7 @@ def write_results(
             default=str,
         )
     )
-    (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+    (folder / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
     write_closures(folder / "closures.csv", record, positions, config.radius)
     with (folder / "runtime.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["module", "mean_ms", "median_ms", "calls"])
@@ -212,13 +212,16 @@ def write_results(
     return folder
 
 
-def _jsonable(value):
+def jsonable(value):
+    """``value`` with numpy scalars/arrays as Python numbers and non-finite floats as ``None``."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, (np.floating, float)):
         return None if not np.isfinite(value) else float(value)
     if isinstance(value, np.integer):
         return int(value)
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
     return value

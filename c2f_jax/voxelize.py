@@ -18,6 +18,7 @@ import numpy as np
 from c2f_jax.config import VoxelConfig
 
 MIN_BUCKET = 1024
+PAPER_GRID = VoxelConfig()
 
 
 def _cell_indices(points, config: VoxelConfig, xp):
@@ -28,14 +29,16 @@ def _cell_indices(points, config: VoxelConfig, xp):
     size = xp.asarray([nx, ny, nz], dtype=points.dtype)
     scaled = (points - lo) * (size / (hi - lo))
     ijk = xp.floor(scaled).astype(xp.int32)
-    inside = xp.all((points >= lo) & (points < hi) & (ijk >= 0) & (ijk < size.astype(xp.int32)), axis=-1)
+    inside = xp.all(
+        (points >= lo) & (points < hi) & (ijk >= 0) & (ijk < size.astype(xp.int32)), axis=-1
+    )
     flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
     return flat, inside
 
 
 @functools.partial(jax.jit, static_argnames=("config", "dtype"))
 def voxelize(
-    points: jax.Array, mask: jax.Array, config: VoxelConfig = VoxelConfig(), dtype=jnp.uint8
+    points: jax.Array, mask: jax.Array, config: VoxelConfig = PAPER_GRID, dtype=jnp.uint8
 ) -> jax.Array:
     """Binary occupancy of ``points`` ``[N, 3]`` (rows where ``mask`` ``[N]`` is True).
 
@@ -51,7 +54,7 @@ def voxelize(
     return grid.reshape(config.shape)
 
 
-def voxelize_numpy(points: np.ndarray, config: VoxelConfig = VoxelConfig()) -> np.ndarray:
+def voxelize_numpy(points: np.ndarray, config: VoxelConfig = PAPER_GRID) -> np.ndarray:
     """Straightforward numpy reference of :func:`voxelize` for ``points`` ``[N, 3]``."""
     points = np.asarray(points, dtype=np.float32)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -100,7 +103,7 @@ def pad_points(points: np.ndarray, bucket: int | None = None, source: str = "sca
 
 
 def voxelize_scan(
-    points: np.ndarray, config: VoxelConfig = VoxelConfig(), source: str = "scan"
+    points: np.ndarray, config: VoxelConfig = PAPER_GRID, source: str = "scan"
 ) -> jax.Array:
     """Host convenience: clean, pad and voxelize one scan ``[N, >=3]`` -> ``[X, Y, Z]`` uint8."""
     padded = pad_points(points, source=source)

@@ -4,6 +4,7 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -40,6 +41,9 @@ def test_smoke_both_stages_and_noop_resume(tmp_path):
     assert recorded["model"]["name"] == "tiny"
     config, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
     assert config == TINY
+    loop.export_best(workdir, tmp_path / "again")
+    _, again = checkpointing.load_pretrained(str(tmp_path / "again"))
+    jax.tree.map(np.testing.assert_array_equal, exported, again)
     # a second run with --workdir alone resumes at the end and trains nothing more
     again = loop.train_and_evaluate(loop.load_recorded_config(workdir), workdir)
     assert again["stage2"]["best_step"] == 2

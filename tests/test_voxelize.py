@@ -62,7 +62,9 @@ def test_rotating_the_cloud_rotates_the_grid(seed, quarter_turns):
     lo = np.array([SMALL.x_range[0], SMALL.y_range[0], SMALL.z_range[0]])
     pts = (lo + (cells + 0.5) * size).astype(np.float32)  # cell centres: no boundary ambiguity
     angle = quarter_turns * np.pi / 2
-    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    rot = np.array(
+        [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    )
     rotated = (pts @ rot.T).astype(np.float32)
     expected = np.rot90(np.asarray(voxelize_scan(pts, SMALL)), k=quarter_turns, axes=(0, 1))
     np.testing.assert_array_equal(np.asarray(voxelize_scan(rotated, SMALL)), expected)
@@ -75,7 +77,9 @@ def test_vmap_equals_loop():
     masks = jnp.stack([jnp.asarray(c.mask) for c in clouds])
     batched = jax.vmap(lambda p, m: voxelize(p, m, SMALL))(points, masks)
     for b, c in enumerate(clouds):
-        np.testing.assert_array_equal(np.asarray(batched[b]), np.asarray(voxelize(c.points, c.mask, SMALL)))
+        np.testing.assert_array_equal(
+            np.asarray(batched[b]), np.asarray(voxelize(c.points, c.mask, SMALL))
+        )
 
 
 def test_compiles_once_per_bucket():

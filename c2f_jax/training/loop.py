@@ -184,16 +184,28 @@ def _fit(
     return state
 
 
+def _abstract(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+
+
+def state_template(config, model: ModelConfig, stage: int) -> dict:
+    """Shapes and dtypes of the train state of ``stage`` (nothing allocated)."""
+    c = config[f"stage{stage}"]
+    tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
+    params = jax.eval_shape(Network(model).init, jax.random.PRNGKey(0))
+    return jax.eval_shape(
+        lambda p: steps.init_state(p, tx, steps.STAGE_TRAINABLE[stage], 0), params
+    )
+
+
 def _restore_or_init(ckpt: ckpt_lib.Checkpointer, fresh: dict) -> dict:
     if ckpt.latest_step() is None:
         return fresh
-    abstract = jax.eval_shape(lambda: fresh)
-    return ckpt.restore(abstract)
+    return ckpt.restore(_abstract(fresh))
 
 
-def _best_params(ckpt: ckpt_lib.Checkpointer, template: dict) -> dict:
+def _best_params(ckpt: ckpt_lib.Checkpointer, abstract: dict) -> dict:
     """Params of the best checkpoint (falling back to the latest) of a finished stage."""
-    abstract = jax.eval_shape(lambda: template)
     which = "best" if ckpt.best()[0] is not None else "latest"
     return ckpt.restore(abstract, which=which)["params"]
 
@@ -211,7 +223,9 @@ def _export(config, model: ModelConfig, params: dict, meta: dict) -> None:
     target = export_path(config.export_dir)
     if target is not None:
         meta = {**meta, "config": config.to_dict()}
-        ckpt_lib.export_pretrained(target, model, params, meta, config.get("export_dtype", "float16") or None)
+        ckpt_lib.export_pretrained(
+            target, model, params, meta, config.get("export_dtype", "float16") or None
+        )
 
 
 def run_stage1(
@@ -235,6 +249,7 @@ def run_stage1(
     val_pairs = val_sampler.fixed_pairs(config.seed, c.val_pairs)
     tic = time.time()
     with ckpt_lib.Checkpointer(workdir / "stage1", max_to_keep=c.keep) as ckpt:
+        abstract = _abstract(fresh)
         state = _restore_or_init(ckpt, fresh)
         state = _fit(
             1,
@@ -251,7 +266,7 @@ def run_stage1(
             prefetch=True,
         )
         best_step, best_iou = ckpt.best()
-        best = _best_params(ckpt, fresh)
+        best = _best_params(ckpt, abstract)
     summary = {
         "stage": 1,
         "best_step": best_step,
@@ -357,6 +372,7 @@ def run_stage2(
         return {"recall1": evaluate.recall_at_1(desc, val, radius=c.pos_radius)}
 
     with ckpt_lib.Checkpointer(folder, max_to_keep=c.keep) as ckpt:
+        abstract = _abstract(fresh)
         state = _restore_or_init(ckpt, fresh)
         step_fn = steps.make_stage2_step(
             net, tx, c.positives, c.margin, c.reduce_negatives, c.positive
@@ -376,7 +392,7 @@ def run_stage2(
             on_step=mine,
         )
         best_step, best_recall = ckpt.best()
-        best = _best_params(ckpt, fresh)
+        best = _best_params(ckpt, abstract)
     summary = {
         "stage": 2,
         "best_step": best_step,
@@ -413,12 +429,7 @@ def export_best(
         folder = workdir / f"stage{s}"
         if not (folder / "best.json").exists():
             continue
-        c = config[f"stage{s}"]
-        tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
-        abstract = jax.eval_shape(Network(model).init, jax.random.PRNGKey(0))
-        template = jax.eval_shape(
-            lambda p: steps.init_state(p, tx, steps.STAGE_TRAINABLE[s], 0), abstract
-        )  # noqa: B023
+        template = state_template(config, model, s)
         with ckpt_lib.Checkpointer(folder) as ckpt:
             best_step, best_value = ckpt.best()
             params = ckpt.restore(template, which="best")["params"]
@@ -459,10 +470,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
             )
         elif (workdir / "stage1" / "best.json").exists():
             with ckpt_lib.Checkpointer(workdir / "stage1") as ckpt:
-                tx = steps.make_optimizer(1.0, 2, 1, 0.0, 1.0)
-                params = _best_params(
-                    ckpt, steps.init_state(params, tx, steps.STAGE_TRAINABLE[1], config.seed)
-                )
+                params = _best_params(ckpt, state_template(config, model, 1))
         if 2 in stages:
             params, results["stage2"] = run_stage2(
                 config, model, net, params, train, val, workdir, log

@@ -63,7 +63,9 @@ def plot_curves(log: MetricsLog, path: str | Path) -> Path:
             else:
                 ax.plot(xs, ys, alpha=0.3)
                 k = min(20, len(ys))
-                ax.plot(xs[k - 1 :], np.convolve(ys, np.ones(k) / k, mode="valid"), label=f"mean of {k}")
+                ax.plot(
+                    xs[k - 1 :], np.convolve(ys, np.ones(k) / k, mode="valid"), label=f"mean of {k}"
+                )
                 ax.legend(loc="upper right")
         ax.set_title(title)
         ax.set_xlabel("step")

@@ -94,7 +94,7 @@ def make_stage1_step(net: Network, tx: optax.GradientTransformation, per_sample:
         (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(train)
         return _apply(state, grads, tx, trainable), {
             "loss": loss,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
         }
 
     return step
@@ -136,7 +136,7 @@ def make_stage2_step(
         loss, grads = jax.value_and_grad(loss_fn)(train)
         return _apply(state, grads, tx, trainable), {
             "loss": loss,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
         }
 
     return step
