@@ -243,3 +243,15 @@ def test_culling_drops_no_hit():
         np.testing.assert_array_equal(a.ray, b.ray)
         np.testing.assert_array_equal(a.kind, b.kind)
         np.testing.assert_allclose(a.points, b.points, atol=1e-5)
+
+
+def test_default_cache_folder_is_keyed_by_renderer_version_and_configs(monkeypatch, tmp_path, loop):
+    monkeypatch.setenv("C2F_CACHE", str(tmp_path))
+    base = SimSequence(loop, seed=0, sensor=TINY, limit=2, cache=True).cache_root
+    assert base.parent == tmp_path / "sim" and f"-v{source.RENDER_VERSION}-" in base.name
+    other_world = SimSequence(
+        loop, seed=0, sensor=TINY, limit=2, cache=True, world_config=WorldConfig(clearance=5.0)
+    )
+    assert other_world.cache_root != base
+    monkeypatch.setattr(source, "RENDER_VERSION", source.RENDER_VERSION + 1)
+    assert SimSequence(loop, seed=0, sensor=TINY, limit=2, cache=True).cache_root != base

@@ -36,6 +36,10 @@ from c2f_jax.sim.world import (
     present,
 )
 
+# Bump when the world or sensor model changes what a render contains: cached renders of an
+# older version are then never reused (their cache folders carry the version in their name).
+RENDER_VERSION = 2
+
 # sim (X = cam x, Y = cam z, Z up) -> KITTI camera-0 world (x right, y down, z forward)
 SIM_TO_KITTI = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])
 MIN_BUCKET = 4

@@ -17,7 +17,13 @@ from c2f_jax.datasets.base import Scan
 from c2f_jax.datasets.io import NOMINAL_KITTI_TR, read_kitti_bin, write_kitti_bin
 from c2f_jax.paths import cache_dir
 from c2f_jax.sim.lidar import LidarConfig, get_lidar
-from c2f_jax.sim.render import RenderedScan, render_scan, scan_geometry, sensor_poses
+from c2f_jax.sim.render import (
+    RENDER_VERSION,
+    RenderedScan,
+    render_scan,
+    scan_geometry,
+    sensor_poses,
+)
 from c2f_jax.sim.trajectories import Trajectory, get_trajectory
 from c2f_jax.sim.world import World, WorldConfig, build_world
 
@@ -42,7 +48,7 @@ class SimSequence:
     same bytes whatever ``stride`` / ``limit`` select. ``cache``: a folder (or True for
     ``cache_dir()/sim/<trajectory>-seed<S>-<sensor>``) holding renders in the KITTI layout,
     named by full-trajectory frame; scans found there are read back, new ones are written
-    there. The cache is keyed by names only: give custom trajectories or sensors their own.
+    there. The default cache is keyed by the trajectory name, seed, renderer version, world and sensor config.
 
     Attributes: ``poses`` ``[N, 4, 4]`` LiDAR -> world (KITTI convention), ``camera_poses``,
     ``original_poses`` (the trajectory's), ``calib_tr`` (velodyne -> camera), ``timestamps``,
@@ -82,7 +88,7 @@ class SimSequence:
         self.name = f"sim-{full.name}-seed{self.seed}-{self.lidar.name}"
         self._geom = None
         self.cache_root = _cache_root(
-            cache, f"{full.name}-seed{self.seed}-{self.lidar.name}", world_config
+            cache, f"{full.name}-seed{self.seed}-{self.lidar.name}", world_config, self.lidar
         )
 
     def __len__(self) -> int:
@@ -159,11 +165,11 @@ def scan_path(root: Path, sequence: str, frame: int) -> Path:
     return Path(root) / "sequences" / sequence / "velodyne" / f"{frame:06d}.bin"
 
 
-def _cache_root(cache, stem: str, config: WorldConfig) -> Path | None:
+def _cache_root(cache, stem: str, world: WorldConfig, lidar: LidarConfig) -> Path | None:
+    """The render cache folder; the default one is keyed by the renderer version and configs."""
     if cache is None or cache is False:
         return None
     if cache is True:
-        if config != DEFAULT_WORLD:
-            stem += f"-world{zlib.crc32(repr(config).encode()):08x}"
-        return cache_dir() / "sim" / stem
+        digest = zlib.crc32(repr((RENDER_VERSION, world, lidar)).encode())
+        return cache_dir() / "sim" / f"{stem}-v{RENDER_VERSION}-{digest:08x}"
     return Path(cache)

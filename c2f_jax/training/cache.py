@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from c2f_jax.config import VoxelConfig
 from c2f_jax.paths import cache_dir
+from c2f_jax.sim.render import RENDER_VERSION
 from c2f_jax.voxelize import voxelize_numpy, voxelize_scan
 
 CACHE_VERSION = 1
@@ -61,7 +62,8 @@ def _cache_path(
     spec: str, sensor: str, stride: int, limit: int, voxel: VoxelConfig, root: Path
 ) -> Path:
     key = json.dumps(
-        [CACHE_VERSION, spec, sensor, stride, limit, dataclasses.asdict(voxel)], sort_keys=True
+        [CACHE_VERSION, RENDER_VERSION, spec, sensor, stride, limit, dataclasses.asdict(voxel)],
+        sort_keys=True,
     )
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     safe = spec.replace(":", "_").replace("/", "_")
