@@ -81,12 +81,17 @@ class OverlapConfig:
     ``head_hidden``: channels of the first 3x3 conv of the classification head;
     ``max_cells``: cap on the occupied cells a scan attends over (those nearest the sensor are
     kept; 0 = all ``h*w``). Exact whenever a scan has at most that many occupied cells.
+    ``similarity_temperature``: 0 is the paper's ``softmax(q k^T / sqrt(d))``; ``t > 0`` centres
+    each scan's query/key rows over its cells, L2-normalizes them and uses ``softmax(t cos)``,
+    with query and key projections tied and the fusion MLP a difference detector at init (a
+    from-scratch head then attends to the matching cell instead of near-uniformly).
     """
 
     attn_dim: int = 64
     mlp_hidden: int = 128
     head_hidden: int = 64
     max_cells: int = 768
+    similarity_temperature: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -138,7 +143,9 @@ SMALL = ModelConfig(
         out_channels=256,
     ),
     descriptor=DescriptorConfig(mlp_hidden=256, clusters=32, dim=256),
-    overlap=OverlapConfig(attn_dim=64, mlp_hidden=64, head_hidden=64, max_cells=0),
+    overlap=OverlapConfig(
+        attn_dim=64, mlp_hidden=64, head_hidden=64, max_cells=0, similarity_temperature=20.0
+    ),
 )
 
 TINY = ModelConfig(

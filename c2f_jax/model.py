@@ -65,7 +65,10 @@ class Network:
         Kernels ~ N(0, 1/fan_in), NetVLAD centres ~ N(0, 1/C), biases 0, norm scales 1. One
         normal draw for the whole tree (compiles in a fraction of per-layer initializers' time).
         """
-        return _init_params(self.param_shapes(), rng)
+        params = _init_params(self.param_shapes(), rng)
+        if self.config.overlap.similarity_temperature > 0:
+            params["overlap"] = overlap.similarity_init(params["overlap"])
+        return params
 
     def param_shapes(self) -> Params:
         """``ShapeDtypeStruct`` tree of the parameters (nothing allocated)."""
@@ -119,7 +122,10 @@ class Network:
                 feat, self.apply_feature_mask(feat) if mask is None else mask
             )
         self._check(feat, self.config.feature_shape, "feat", batched=False)
-        return overlap.prepare(params["overlap"], feat, mask, self.config.overlap.max_cells)
+        cfg = self.config.overlap
+        return overlap.prepare(
+            params["overlap"], feat, mask, cfg.max_cells, cfg.similarity_temperature
+        )
 
     def apply_overlap_logits(
         self,

@@ -116,13 +116,40 @@ def dense_mask(entry: Entry, h: int, w: int) -> jax.Array:
     return _scatter(entry.valid[:, None], entry.cells, h, w)[..., 0]
 
 
+def _centred_unit_rows(rows: jax.Array, valid: jax.Array) -> jax.Array:
+    """``[M, d]`` rows minus their mean over the valid rows, L2-normalized; invalid rows 0."""
+    mean = jnp.sum(rows * valid[:, None], axis=0) / jnp.maximum(jnp.sum(valid), 1.0)
+    centred = (rows - mean) * valid[:, None]
+    return centred * jax.lax.rsqrt(jnp.sum(centred * centred, axis=-1, keepdims=True) + 1e-6)
+
+
+def similarity_init(params: Params) -> Params:
+    """Overlap parameters for similarity attention: key tied to query, value = -own (no bias).
+
+    The fusion MLP's hidden layer then starts as ``relu(W (f - att))``: small where the partner
+    holds a matching cell.
+    """
+    return {
+        **params,
+        "key": params["query"],
+        "key_bias": params["query_bias"],
+        "value": -params["own"],
+        "value_bias": jnp.zeros_like(params["value_bias"]),
+    }
+
+
 def prepare(
-    params: Params, feat: jax.Array, mask: jax.Array | None = None, max_cells: int = 0
+    params: Params,
+    feat: jax.Array,
+    mask: jax.Array | None = None,
+    max_cells: int = 0,
+    temperature: float = 0.0,
 ) -> Entry:
     """``[h, w, C]`` feature (+ ``[h, w]`` mask; default: nonzero cells) -> :class:`Entry`.
 
     Cells beyond ``max_cells`` are treated as empty (dropped before any conv), so an entry is
-    exactly the scan restricted to its kept cells.
+    exactly the scan restricted to its kept cells. ``temperature > 0``: similarity attention
+    (see :class:`~c2f_jax.config.OverlapConfig`).
     """
     feat = feat.astype(jnp.float32)
     h, w, c = feat.shape
@@ -136,6 +163,12 @@ def prepare(
         (rows @ params[n] + params[f"{n}_bias"]) * valid[:, None]
         for n in ("query", "key", "value", "own")
     ]
+    if temperature > 0:
+        scale = temperature * jnp.sqrt(
+            float(proj[0].shape[-1])
+        )  # masked_attention divides by sqrt(d)
+        proj[0] = scale * _centred_unit_rows(proj[0], valid)
+        proj[1] = _centred_unit_rows(proj[1], valid)
     base = _conv3x3(f + params["out_bias"] * kept, params["conv1"]) + params["conv1_bias"]
     base = _gather(base, cells) * valid[:, None]
     return Entry(*proj, base, cells, valid)

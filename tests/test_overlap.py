@@ -21,8 +21,15 @@ def feats():
     )
 
 
-def reference_pair(p, fp, fq, mp, mq):
-    """The paper's formula, computed directly (no precomputation, no folding)."""
+def reference_pair(p, fp, fq, mp, mq, temperature=0.0):
+    """The paper's formula, computed directly (no precomputation, no folding).
+
+    ``temperature > 0``: similarity attention, ``softmax(t cos(q - mean q, k - mean k))``.
+    """
+
+    def unit(x, m):
+        x = x - (x * m[:, None]).sum(0) / m.sum()
+        return x / np.sqrt((x * x).sum(-1, keepdims=True) + 1e-6)
 
     def conv(x, k, b):
         y = jax.lax.conv_general_dilated(
@@ -34,7 +41,12 @@ def reference_pair(p, fp, fq, mp, mq):
         h, w, c = fa.shape
         a, b = (fa * ma[..., None]).reshape(h * w, c), (fb * mb[..., None]).reshape(h * w, c)
         q, k = a @ p["query"] + p["query_bias"], b @ p["key"] + p["key_bias"]
-        logits = jnp.where(mb.reshape(-1)[None] > 0, q @ k.T / np.sqrt(q.shape[-1]), -np.inf)
+        if temperature > 0:
+            q, k = unit(q, ma.reshape(-1)), unit(k, mb.reshape(-1))
+            sim = temperature * q @ k.T
+        else:
+            sim = q @ k.T / np.sqrt(q.shape[-1])
+        logits = jnp.where(mb.reshape(-1)[None] > 0, sim, -np.inf)
         att = jax.nn.softmax(logits, axis=-1) @ (b @ p["value"] + p["value_bias"])
         hidden = jax.nn.relu(a @ p["own"] + p["own_bias"] + att)  # W1 split: own half, value half
         r = (a + hidden @ p["out"] + p["out_bias"]) * ma.reshape(-1, 1)
@@ -162,3 +174,35 @@ def test_stack_and_take_build_candidate_batches(feats):
 def test_compress_rejects_unknown_format(feats):
     with pytest.raises(ValueError, match="float16"):
         compact.compress(tiny_net().prepare_candidate(tiny_params(), feats[0]), "float16")
+
+
+def similarity_net(temperature: float = 10.0) -> Network:
+    base = get_config("tiny")
+    return Network(
+        dataclasses.replace(
+            base, overlap=dataclasses.replace(base.overlap, similarity_temperature=temperature)
+        )
+    )
+
+
+def test_similarity_attention_matches_direct_formula_and_is_symmetric(feats):
+    net = similarity_net(10.0)
+    params = net.init(jax.random.key(0))
+    masks = np.asarray(net.feature_mask(feats)).astype(np.float32)
+    tau, gq, _ = net.verify(params, feats[0], feats[1:])
+    ref_tau, ref_p, _ = reference_pair(
+        params["overlap"], feats[0], feats[1], masks[0], masks[1], temperature=10.0
+    )
+    np.testing.assert_allclose(tau[0], ref_tau, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(gq[0], ref_p, rtol=1e-4, atol=1e-5)
+    back, _, _ = net.verify(params, feats[1], feats[:1])
+    np.testing.assert_allclose(back[0], tau[0], rtol=1e-5, atol=1e-6)
+    assert np.all((np.asarray(tau) >= 0) & (np.asarray(tau) <= 1))
+
+
+def test_similarity_init_ties_key_to_query_and_negates_value():
+    params = similarity_net().init(jax.random.key(1))["overlap"]
+    np.testing.assert_array_equal(params["key"], params["query"])
+    np.testing.assert_array_equal(params["value"], -params["own"])
+    plain = tiny_net().init(jax.random.key(1))["overlap"]
+    assert not np.array_equal(plain["key"], plain["query"])

@@ -200,3 +200,15 @@ def test_pretrained_mismatch_is_a_clear_error(tmp_path):
     checkpointing.export_pretrained(tmp_path / "w", SMALL, params)
     with pytest.raises(checkpointing.CheckpointMismatchError, match="params.npz"):
         checkpointing.load_pretrained(str(tmp_path / "w"))
+
+
+def test_pair_score_bce_prefers_scores_that_match_the_true_overlap():
+    from c2f_jax.training.losses import pair_score_bce
+
+    mask = np.ones((2, 4, 4), bool)
+    gt_p = np.zeros((2, 4, 4), bool)
+    gt_p[0] = True  # pair 0 overlaps fully, pair 1 not at all
+    right = pair_score_bce(jnp.array([0.9, 0.1]), gt_p, gt_p, mask, mask)
+    wrong = pair_score_bce(jnp.array([0.1, 0.9]), gt_p, gt_p, mask, mask)
+    assert float(right) < float(wrong)
+    np.testing.assert_allclose(float(right), -np.log(0.9), rtol=1e-5)

@@ -64,3 +64,18 @@ def lazy_triplet(
     else:
         raise ValueError(f"reduce_negatives must be 'max' or 'sum', got {reduce_negatives!r}")
     return jnp.mean(per_query)
+
+
+def pair_score_bce(
+    tau: jax.Array, gt_p: jax.Array, gt_q: jax.Array, mask_p: jax.Array, mask_q: jax.Array
+) -> jax.Array:
+    """BCE of predicted scores ``tau`` ``[B]`` against the true overlap share of each pair.
+
+    The target is the paper's score computed on the ground-truth maps ``[B, h, w]``; this pair
+    term pushes whole pairs apart, where the per-cell loss alone allows a partner-blind prior.
+    """
+    from c2f_jax.overlap import overlap_score
+
+    target = overlap_score(gt_p.astype(jnp.float32), gt_q.astype(jnp.float32), mask_p, mask_q)
+    tau = jnp.clip(tau, 1e-6, 1.0 - 1e-6)
+    return -jnp.mean(target * jnp.log(tau) + (1.0 - target) * jnp.log(1.0 - tau))
