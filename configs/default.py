@@ -52,6 +52,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage1.far_fraction = 0.2  # share of pairs with no overlap at all (all-negative maps)
     c.stage1.radius = 1  # cells
     c.stage1.per_sample_weights = False  # positive fraction p per map instead of per batch
+    c.stage1.pair_weight = 2.0  # weight of the pair-level BCE of tau (0: per-cell loss only)
     c.stage1.val_pairs = 48
     c.stage1.log_every = 5
     c.stage1.eval_every = 100

@@ -255,7 +255,7 @@ def run_stage1(
             1,
             c,
             state,
-            steps.make_stage1_step(net, tx, c.per_sample_weights),
+            steps.make_stage1_step(net, tx, c.per_sample_weights, c.get("pair_weight", 0.0)),
             lambda s: sampler.batch(config.seed, s, c.batch_size),
             lambda st: evaluate.overlap_validation(net, st["params"], val_sampler, val_pairs),
             "iou",

@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import optax
 
 from c2f_jax.model import Network
-from c2f_jax.training.losses import lazy_triplet, weighted_bce
+from c2f_jax.overlap import overlap_score
+from c2f_jax.training.losses import lazy_triplet, pair_score_bce, weighted_bce
 
 STAGE_TRAINABLE = {1: ("encoder", "overlap"), 2: ("descriptor",)}
 
@@ -69,8 +70,12 @@ def _apply(
     }
 
 
-def overlap_loss(net: Network, params: dict, batch: dict, per_sample: bool = False):
-    """Weighted BCE of both sides of the pairs in ``batch``; returns ``(loss, (logits_p, logits_q))``."""
+def overlap_loss(
+    net: Network, params: dict, batch: dict, per_sample: bool = False, pair_weight: float = 0.0
+):
+    """Weighted BCE of both sides of the pairs in ``batch`` (+ ``pair_weight`` x the pair-level
+    BCE of tau, :func:`~c2f_jax.training.losses.pair_score_bce`); returns
+    ``(loss, (logits_p, logits_q))``."""
     b = batch["bev_p"].shape[0]
     feat = net.apply_encode(params, jnp.concatenate([batch["bev_p"], batch["bev_q"]]))
     lp, lq = net.apply_overlap_logits(params, feat[:b], feat[b:], batch["mask_p"], batch["mask_q"])
@@ -78,17 +83,26 @@ def overlap_loss(net: Network, params: dict, batch: dict, per_sample: bool = Fal
         weighted_bce(lp, batch["gt_p"], batch["mask_p"], per_sample=per_sample)
         + weighted_bce(lq, batch["gt_q"], batch["mask_q"], per_sample=per_sample)
     )
+    if pair_weight:
+        mp, mq = batch["mask_p"], batch["mask_q"]
+        tau = overlap_score(jax.nn.sigmoid(lp), jax.nn.sigmoid(lq), mp, mq)
+        loss = loss + pair_weight * pair_score_bce(tau, batch["gt_p"], batch["gt_q"], mp, mq)
     return loss, (lp, lq)
 
 
-def make_stage1_step(net: Network, tx: optax.GradientTransformation, per_sample: bool = False):
+def make_stage1_step(
+    net: Network,
+    tx: optax.GradientTransformation,
+    per_sample: bool = False,
+    pair_weight: float = 0.0,
+):
     trainable = STAGE_TRAINABLE[1]
 
     @functools.partial(jax.jit, donate_argnums=0)
     def step(state: dict, batch: dict):
         def loss_fn(train):
             _, frozen = _split(state["params"], trainable)
-            return overlap_loss(net, {**frozen, **train}, batch, per_sample)
+            return overlap_loss(net, {**frozen, **train}, batch, per_sample, pair_weight)
 
         train, _ = _split(state["params"], trainable)
         (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(train)
