@@ -204,6 +204,20 @@ def _restore_or_init(ckpt: ckpt_lib.Checkpointer, fresh: dict) -> dict:
     return ckpt.restore(_abstract(fresh))
 
 
+def _stage_result(
+    ckpt: ckpt_lib.Checkpointer, abstract: dict, stage: int, metric: str, tic: float
+) -> tuple[dict, dict]:
+    """The stage's best parameters and its summary record (best step, best validation value)."""
+    best_step, best_value = ckpt.best()
+    summary = {
+        "stage": stage,
+        "best_step": best_step,
+        f"best_val_{metric}": best_value,
+        "wall_s": time.time() - tic,
+    }
+    return _best_params(ckpt, abstract), summary
+
+
 def _best_params(ckpt: ckpt_lib.Checkpointer, abstract: dict) -> dict:
     """Params of the best checkpoint (falling back to the latest) of a finished stage."""
     which = "best" if ckpt.best()[0] is not None else "latest"
@@ -265,14 +279,7 @@ def run_stage1(
             c.batch_size,
             prefetch=True,
         )
-        best_step, best_iou = ckpt.best()
-        best = _best_params(ckpt, abstract)
-    summary = {
-        "stage": 1,
-        "best_step": best_step,
-        "best_val_iou": best_iou,
-        "wall_s": time.time() - tic,
-    }
+        best, summary = _stage_result(ckpt, abstract, 1, "iou", tic)
     _export(config, model, best, summary)
     return best, summary
 
@@ -391,14 +398,7 @@ def run_stage2(
             c.batch_size,
             on_step=mine,
         )
-        best_step, best_recall = ckpt.best()
-        best = _best_params(ckpt, abstract)
-    summary = {
-        "stage": 2,
-        "best_step": best_step,
-        "best_val_recall1": best_recall,
-        "wall_s": time.time() - tic,
-    }
+        best, summary = _stage_result(ckpt, abstract, 2, "recall1", tic)
     _export(config, model, best, summary)
     return best, summary
 
