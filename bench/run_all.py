@@ -13,13 +13,17 @@ the Scan Context baseline, and writes ``<out>/run_all.json`` plus ``<out>/run_al
   sequence; the exhaustive time is extrapolated from a measured subset (stated in the output).
 
     python bench/run_all.py --quick        # 2 sequences, every 10th scan (~10 min here)
-    python bench/run_all.py                # all 6 sequences, every scan (hours on 2 CPU cores)
+    python bench/run_all.py                # every sequence, every scan (about an hour or more here)
+
+Each finished sequence is saved to ``<out>/done/<seq>.json`` with the settings and a fingerprint
+of the weights; an interrupted run, started again with the same arguments, reuses them.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import platform
 import time
@@ -101,6 +105,58 @@ def resolve_checkpoint(args) -> tuple[str, str | None, str | None]:
         note = f"no weights {args.checkpoint!r} ({err}); using RANDOM {args.model} weights: accuracy figures are meaningless"
         warnings.warn(note, stacklevel=2)
         return "random", args.model, note
+
+
+def weights_fingerprint(checkpoint: str) -> str:
+    """SHA-1 of the weights file of ``checkpoint`` (``"random"`` for random init)."""
+    if checkpoint == "random":
+        return "random"
+    from c2f_jax.training.checkpointing import PARAMS_FILE, PRETRAINED_ROOT
+
+    folder = Path(checkpoint) if Path(checkpoint).is_dir() else PRETRAINED_ROOT / checkpoint
+    return hashlib.sha1((folder / PARAMS_FILE).read_bytes()).hexdigest()
+
+
+def run_key(args, checkpoint: str, model: str | None, sequence: str) -> dict[str, Any]:
+    """What a finished sequence's result depends on; a saved result is reused only if it matches."""
+    return {
+        "sequence": sequence,
+        "stride": args.stride,
+        "limit": args.limit,
+        "exclude": args.exclude,
+        "scan_context": args.scan_context,
+        "model": model,
+        "weights": weights_fingerprint(checkpoint),
+    }
+
+
+def evaluate_sequence(args, checkpoint: str, model: str | None, seq: str) -> dict[str, Any]:
+    """Evaluate one sequence, or reuse ``<out>/done/<seq>.json`` from an interrupted run of the same key."""
+    key = run_key(args, checkpoint, model, seq)
+    saved = args.out / "done" / f"{seq}.json"
+    if saved.exists():
+        run = json.loads(saved.read_text())
+        if run.get("key") == key:
+            print(f"{seq}: reusing the finished result in {saved}")
+            run["runtime_rows"] = runtime_rows(run["runtime"])
+            return run
+    t0 = time.perf_counter()
+    folder, result = evaluate(eval_config(args, checkpoint, model, seq))
+    run = {
+        "key": key,
+        "folder": str(folder),
+        "scans": json.loads((folder / "config.json").read_text())["sequence"]["scans"],
+        "wall_s": time.perf_counter() - t0,
+        "metrics": dict(result["metrics"] or {}),
+        "runtime": result["runtime"],
+    }
+    saved.parent.mkdir(parents=True, exist_ok=True)
+    tmp = saved.with_suffix(".tmp")
+    tmp.write_text(json.dumps(jsonable(run), indent=1))
+    tmp.replace(saved)
+    run["runtime_rows"] = runtime_rows(result["runtime"])
+    print(f"{seq}: {run['scans']} scans in {run['wall_s']:.0f} s; results in {folder}")
+    return run
 
 
 def eval_config(args, checkpoint, model, sequence: str, **changes) -> EvalConfig:
@@ -284,18 +340,7 @@ def main() -> None:
         notes.append(f"SKIPPED: no shipped trajectory for {missing} (c2f_jax/data/kitti/poses).")
     runs: dict[str, dict] = {}
     for seq in (s for s in args.sequences if s not in missing):
-        t0 = time.perf_counter()
-        folder, result = evaluate(eval_config(args, checkpoint, model, seq))
-        run = {
-            "folder": str(folder),
-            "scans": json.loads((folder / "config.json").read_text())["sequence"]["scans"],
-            "wall_s": time.perf_counter() - t0,
-            "metrics": dict(result["metrics"] or {}),
-            "runtime": result["runtime"],
-        }
-        run["runtime_rows"] = runtime_rows(result["runtime"])
-        print(f"{seq}: {run['scans']} scans in {run['wall_s']:.0f} s; results in {folder}")
-        runs[seq] = run
+        runs[seq] = evaluate_sequence(args, checkpoint, model, seq)
     report = {
         "mode": "quick" if args.quick else "full",
         "args": {k: str(v) for k, v in vars(args).items()},
@@ -306,7 +351,11 @@ def main() -> None:
     if args.contrast_sequence in runs:
         report["contrast"] = contrast(args, checkpoint, model, runs[args.contrast_sequence])
     report["wall_s"] = time.time() - t_start
-    report["notes"].append(f"Wall time of this run: {report['wall_s'] / 60:.1f} min.")
+    report["sequence_wall_s"] = sum(r["wall_s"] for r in runs.values())
+    report["notes"].append(
+        f"Wall time of this run: {report['wall_s'] / 60:.1f} min; evaluation of the sequences "
+        f"(summed over the runs that produced them, resumes included): {report['sequence_wall_s'] / 60:.1f} min."
+    )
     for run in runs.values():
         run.pop("runtime_rows")
     (args.out / "run_all.json").write_text(json.dumps(jsonable(report), indent=1))

@@ -74,6 +74,24 @@ def test_triplet_loss_falls_when_overfitting(net, params):
     assert float(out["loss"]) < 0.5 * first
 
 
+def test_end_to_end_triplet_trains_encoder_and_falls(net, params):
+    rng = np.random.default_rng(0)
+    bev = (rng.random((2, 13, *TINY.voxel.shape)) < 0.05).astype(np.uint8)
+    bev[:, 1:3] = bev[:, :1] | (rng.random((2, 2, *TINY.voxel.shape)) < 0.01)
+    tx = steps.make_optimizer(3e-3, 30, 1, 0.0, 1.0)
+    state = steps.init_state(params, tx, steps.stage_trainable(2, True), 0)
+    step = steps.make_stage2_step(net, tx, num_pos=2, train_encoder=True)
+    first = None
+    for _ in range(30):
+        state, out = step(state, bev)
+        first = float(out["loss"]) if first is None else first
+    assert float(out["loss"]) < 0.5 * first
+    moved = jax.tree.leaves(state["params"]["encoder"])[0]
+    assert not np.allclose(moved, jax.tree.leaves(params["encoder"])[0])
+    untouched = jax.tree.leaves(state["params"]["overlap"])[0]
+    np.testing.assert_array_equal(untouched, jax.tree.leaves(params["overlap"])[0])
+
+
 def test_resume_matches_uninterrupted_run(params, pairs, stage1, tmp_path):
     tx, step = stage1
     fresh = lambda: steps.init_state(params, tx, steps.STAGE_TRAINABLE[1], 0)  # noqa: E731

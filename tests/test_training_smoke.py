@@ -50,6 +50,19 @@ def test_smoke_both_stages_and_noop_resume(tmp_path):
     assert len(MetricsLog(workdir / "metrics.jsonl").rows()) == len(rows)
 
 
+def test_stage2_can_train_the_encoder(tmp_path):
+    c = _tiny(tmp_path)
+    c.stages = "2"
+    c.stage2.train_encoder = True
+    results = loop.train_and_evaluate(c, tmp_path / "run")
+    assert results["stage2"]["best_step"] == 2
+    _, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
+    init = loop.Network(TINY).init(jax.random.PRNGKey(c.seed))
+    before = [np.asarray(x, np.float16) for x in jax.tree.leaves(init["encoder"])]
+    after = [np.asarray(x, np.float16) for x in jax.tree.leaves(exported["encoder"])]
+    assert any(not np.array_equal(a, b) for a, b in zip(after, before))
+
+
 def test_config_mismatch_is_a_clear_error(tmp_path):
     c = tiny_config.get_config()
     loop.record_config(c, tmp_path)

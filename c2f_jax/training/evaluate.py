@@ -65,6 +65,15 @@ def descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 64) 
     return padded_map(lambda f: net.describe(params, f.astype(np.float32)), feats, chunk)
 
 
+def bev_descriptors(net: Network, params: dict, scans: ScanSet, chunk: int = 32) -> np.ndarray:
+    """Descriptors ``[N, D]`` of every scan of ``scans``, through encoder and descriptor."""
+    out = []
+    for start in range(0, len(scans), chunk):
+        bev = scans.bev(np.arange(start, min(start + chunk, len(scans))))
+        out.append(padded_map(lambda b: net.describe(params, net.encode(params, b)), bev, chunk))
+    return np.concatenate(out)
+
+
 def recall_at_1(
     desc: np.ndarray, scans: ScanSet, exclude_frames: int = 50, radius: float = 10.0
 ) -> float:

@@ -188,14 +188,17 @@ def _abstract(tree: Any) -> Any:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
 
 
+def trainable(config, stage: int) -> tuple[str, ...]:
+    """The networks ``stage`` trains under ``config`` (stage 2 may train the encoder too)."""
+    return steps.stage_trainable(stage, bool(config[f"stage{stage}"].get("train_encoder", False)))
+
+
 def state_template(config, model: ModelConfig, stage: int) -> dict:
     """Shapes and dtypes of the train state of ``stage`` (nothing allocated)."""
     c = config[f"stage{stage}"]
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
     params = jax.eval_shape(Network(model).init, jax.random.PRNGKey(0))
-    return jax.eval_shape(
-        lambda p: steps.init_state(p, tx, steps.STAGE_TRAINABLE[stage], 0), params
-    )
+    return jax.eval_shape(lambda p: steps.init_state(p, tx, trainable(config, stage), 0), params)
 
 
 def _restore_or_init(ckpt: ckpt_lib.Checkpointer, fresh: dict) -> dict:
@@ -247,7 +250,7 @@ def run_stage1(
 ) -> tuple[dict, dict]:
     c = config.stage1
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
-    fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[1], config.seed)
+    fresh = steps.init_state(params, tx, trainable(config, 1), config.seed)
     sampler = PairSampler(
         train,
         model.voxel,
@@ -325,6 +328,66 @@ def _feature_cache(
     return np.load(path, mmap_mode="r")
 
 
+class _FeatureTriplets:
+    """Stage-2 data on frozen-encoder feature caches (the paper's setting)."""
+
+    def __init__(self, net, params, train: ScanSet, val: ScanSet, folder: Path, config):
+        c, model = config.stage2, net.config
+        self.net, self.seed = net, config.seed
+        self.feats = np.array(
+            _feature_cache(
+                net,
+                params,
+                train,
+                folder / "features_train.npy",
+                c.feature_views,
+                model.voxel,
+                _augment(config),
+                config.seed,
+            )
+        )
+        self.val_feats = _feature_cache(
+            net,
+            params,
+            val,
+            folder / "features_val.npy",
+            1,
+            model.voxel,
+            _augment(config),
+            config.seed,
+        )[0]
+
+    def batch(self, idx: np.ndarray, step: int) -> np.ndarray:
+        view = step_rng(self.seed, 4, step).integers(self.feats.shape[0], size=idx.shape)
+        return self.feats[view, idx]
+
+    def train_descriptors(self, params: dict) -> np.ndarray:
+        return evaluate.descriptors(self.net, params, self.feats[0])
+
+    def val_descriptors(self, params: dict) -> np.ndarray:
+        return evaluate.descriptors(self.net, params, self.val_feats)
+
+
+class _BevTriplets:
+    """Stage-2 data as augmented BEV grids, for training the encoder with the descriptor."""
+
+    def __init__(self, net, train: ScanSet, val: ScanSet, voxel, aug: AugmentConfig, seed: int):
+        self.net, self.train, self.val = net, train, val
+        self.voxel, self.aug, self.seed = voxel, aug, seed
+
+    def batch(self, idx: np.ndarray, step: int) -> np.ndarray:
+        rng = step_rng(self.seed, 4, step)
+        bev = self.train.bev(idx.reshape(-1))
+        bev = np.stack([random_view(b, self.voxel, rng, self.aug)[0] for b in bev])
+        return bev.reshape(*idx.shape, *bev.shape[1:])
+
+    def train_descriptors(self, params: dict) -> np.ndarray:
+        return evaluate.bev_descriptors(self.net, params, self.train)
+
+    def val_descriptors(self, params: dict) -> np.ndarray:
+        return evaluate.bev_descriptors(self.net, params, self.val)
+
+
 def run_stage2(
     config, model, net, params, train: ScanSet, val: ScanSet, workdir: Path, log: MetricsLog
 ) -> tuple[dict, dict]:
@@ -334,26 +397,16 @@ def run_stage2(
             f"stage2.ckpt_every ({c.ckpt_every}) must be a multiple of stage2.mine_every ({c.mine_every}) for exact resumes"
         )
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
-    fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[2], config.seed + 2)
+    end_to_end = bool(c.get("train_encoder", False))
+    fresh = steps.init_state(params, tx, trainable(config, 2), config.seed + 2)
     folder = workdir / "stage2"
     folder.mkdir(parents=True, exist_ok=True)
     tic = time.time()
     train = train.subset(np.arange(0, len(train), max(1, c.scan_stride)))
-    feats = np.array(
-        _feature_cache(
-            net,
-            params,
-            train,
-            folder / "features_train.npy",
-            c.feature_views,
-            model.voxel,
-            _augment(config),
-            config.seed,
-        )
-    )
-    val_feats = _feature_cache(
-        net, params, val, folder / "features_val.npy", 1, model.voxel, _augment(config), config.seed
-    )[0]
+    if end_to_end:
+        data = _BevTriplets(net, train, val, model.voxel, _augment(config), config.seed)
+    else:
+        data = _FeatureTriplets(net, params, train, val, folder, config)
     sampler = TripletSampler(
         train,
         c.pos_radius,
@@ -367,22 +420,27 @@ def run_stage2(
 
     def mine(step: int, state: dict) -> None:
         if c.hard_fraction > 0 and step % c.mine_every == 0 and step >= c.mine_after:
-            sampler.set_descriptors(evaluate.descriptors(net, state["params"], feats[0]))
+            sampler.set_descriptors(data.train_descriptors(state["params"]))
 
     def next_batch(step: int) -> np.ndarray:
-        idx = sampler.batch(config.seed, step, c.batch_size)
-        view = step_rng(config.seed, 4, step).integers(feats.shape[0], size=idx.shape)
-        return feats[view, idx]
+        return data.batch(sampler.batch(config.seed, step, c.batch_size), step)
 
     def validate(state: dict) -> dict:
-        desc = evaluate.descriptors(net, state["params"], val_feats)
+        desc = data.val_descriptors(state["params"])
         return {"recall1": evaluate.recall_at_1(desc, val, radius=c.pos_radius)}
 
     with ckpt_lib.Checkpointer(folder, max_to_keep=c.keep) as ckpt:
         abstract = _abstract(fresh)
         state = _restore_or_init(ckpt, fresh)
         step_fn = steps.make_stage2_step(
-            net, tx, c.positives, c.margin, c.reduce_negatives, c.positive
+            net,
+            tx,
+            c.positives,
+            c.margin,
+            c.reduce_negatives,
+            c.positive,
+            train_encoder=end_to_end,
+            negative_grad=bool(c.get("negative_grad", False)),
         )
         state = _fit(
             2,
@@ -397,6 +455,7 @@ def run_stage2(
             workdir,
             c.batch_size,
             on_step=mine,
+            prefetch=end_to_end,
         )
         best, summary = _stage_result(ckpt, abstract, 2, "recall1", tic)
     _export(config, model, best, summary)

@@ -20,6 +20,13 @@ from c2f_jax.training.losses import lazy_triplet, pair_score_bce, weighted_bce
 STAGE_TRAINABLE = {1: ("encoder", "overlap"), 2: ("descriptor",)}
 
 
+def stage_trainable(stage: int, train_encoder: bool = False) -> tuple[str, ...]:
+    """Networks trained in ``stage``; stage 2 with ``train_encoder`` trains the encoder too."""
+    if stage == 2 and train_encoder:
+        return ("encoder", "descriptor")
+    return STAGE_TRAINABLE[stage]
+
+
 def make_optimizer(
     lr: float, steps: int, warmup: int, weight_decay: float, clip: float
 ) -> optax.GradientTransformation:
@@ -122,6 +129,28 @@ def triplet_loss(net: Network, params: dict, feats: jax.Array, num_pos: int, **k
     return lazy_triplet(desc[:, 0], desc[:, 1 : 1 + num_pos], desc[:, 1 + num_pos :], **kwargs)
 
 
+def end_to_end_triplet_loss(
+    net: Network, params: dict, bev: jax.Array, num_pos: int, negative_grad: bool, **kwargs
+) -> jax.Array:
+    """Lazy triplet on BEV grids ``[B, 1 + P + N, X, Y, Z]`` through encoder and descriptor.
+
+    Unless ``negative_grad``, negatives are encoded without a gradient into the encoder (the
+    descriptor still gets one): the query is still pushed away from them, at a fraction of the cost.
+    """
+    b, m = bev.shape[:2]
+
+    def embed(p, grids):
+        flat = grids.reshape(-1, *grids.shape[2:])
+        return net.apply_describe(p, net.apply_encode(p, flat)).reshape(b, grids.shape[1], -1)
+
+    anchors = embed(params, bev[:, : 1 + num_pos])
+    neg_params = (
+        params if negative_grad else {**params, "encoder": jax.lax.stop_gradient(params["encoder"])}
+    )
+    negatives = embed(neg_params, bev[:, 1 + num_pos :])
+    return lazy_triplet(anchors[:, 0], anchors[:, 1:], negatives, **kwargs)
+
+
 def make_stage2_step(
     net: Network,
     tx: optax.GradientTransformation,
@@ -129,22 +158,22 @@ def make_stage2_step(
     margin: float = 0.3,
     reduce_negatives: str = "max",
     positive: str = "hardest",
+    train_encoder: bool = False,
+    negative_grad: bool = False,
 ):
-    trainable = STAGE_TRAINABLE[2]
+    """The stage-2 step: on cached features ``[B, 1+P+N, h, w, C]``, or with ``train_encoder``
+    on BEV grids ``[B, 1+P+N, X, Y, Z]`` (encoder + descriptor trained)."""
+    trainable = stage_trainable(2, train_encoder)
 
     @functools.partial(jax.jit, donate_argnums=0)
-    def step(state: dict, feats: jax.Array):
+    def step(state: dict, batch: jax.Array):
         def loss_fn(train):
             _, frozen = _split(state["params"], trainable)
-            return triplet_loss(
-                net,
-                {**frozen, **train},
-                feats,
-                num_pos,
-                margin=margin,
-                reduce_negatives=reduce_negatives,
-                positive=positive,
-            )
+            params = {**frozen, **train}
+            kwargs = dict(margin=margin, reduce_negatives=reduce_negatives, positive=positive)
+            if train_encoder:
+                return end_to_end_triplet_loss(net, params, batch, num_pos, negative_grad, **kwargs)
+            return triplet_loss(net, params, batch, num_pos, **kwargs)
 
         train, _ = _split(state["params"], trainable)
         loss, grads = jax.value_and_grad(loss_fn)(train)

@@ -1,0 +1,58 @@
+"""bench/run_all.py: finished sequences are reused only when their settings and weights match."""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+import run_all  # noqa: E402
+
+
+def _args(tmp_path: Path, **changes) -> argparse.Namespace:
+    base = dict(stride=10, limit=None, exclude=5, scan_context=True, out=tmp_path)
+    return argparse.Namespace(**{**base, **changes})
+
+
+def _save(args, run: dict, seq: str = "07") -> None:
+    (args.out / "done").mkdir(parents=True, exist_ok=True)
+    (args.out / "done" / f"{seq}.json").write_text(json.dumps(run))
+
+
+class Evaluated(Exception):
+    pass
+
+
+def _refuse(cfg):
+    raise Evaluated(cfg.sequence)
+
+
+def test_finished_sequence_is_reused(tmp_path, monkeypatch):
+    args = _args(tmp_path)
+    runtime = [{"module": "Voxelization", "mean_ms": 1.0, "calls": 3}]
+    _save(args, {"key": run_all.run_key(args, "random", "tiny", "07"), "runtime": runtime})
+    monkeypatch.setattr(run_all, "evaluate", _refuse)
+    run = run_all.evaluate_sequence(args, "random", "tiny", "07")
+    assert run["runtime_rows"]["Voxelization"]["calls"] == 3
+
+
+@pytest.mark.parametrize("change", [{"stride": 1}, {"exclude": 50}, {"scan_context": False}])
+def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
+    old = _args(tmp_path)
+    _save(old, {"key": run_all.run_key(old, "random", "tiny", "07"), "runtime": []})
+    monkeypatch.setattr(run_all, "evaluate", _refuse)
+    with pytest.raises(Evaluated, match="07"):
+        run_all.evaluate_sequence(_args(tmp_path, **change), "random", "tiny", "07")
+
+
+def test_weights_fingerprint_follows_the_file(tmp_path):
+    folder = tmp_path / "w"
+    folder.mkdir()
+    (folder / "params.npz").write_bytes(b"one")
+    first = run_all.weights_fingerprint(str(folder))
+    (folder / "params.npz").write_bytes(b"two")
+    assert run_all.weights_fingerprint(str(folder)) != first
+    assert run_all.weights_fingerprint("random") == "random"
