@@ -79,8 +79,12 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage2.mine_pool = 50
     c.stage2.mine_every = 50
     c.stage2.mine_after = 50
-    c.stage2.train_encoder = False  # True: train encoder + descriptor on BEV grids (no feature cache)
-    c.stage2.negative_grad = False  # with train_encoder: negatives also back-propagate into the encoder
+    c.stage2.train_encoder = (
+        False  # True: train encoder + descriptor on BEV grids (no feature cache)
+    )
+    c.stage2.negative_grad = (
+        False  # with train_encoder: negatives also back-propagate into the encoder
+    )
     c.stage2.feature_views = 1  # cached encoder views per scan (view >= 1: random yaw / occlusion)
     c.stage2.log_every = 5
     c.stage2.eval_every = 100
@@ -88,4 +92,20 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage2.keep = 2
     c.stage2.time_budget_min = 0.0
     c.stage2.scan_stride = 1  # stage 2 uses every n-th cached training scan (feature cache size)
+
+    c.stage3 = ml_collections.ConfigDict()  # overlap head alone on the final encoder (see head.py)
+    c.stage3.steps = 1200
+    c.stage3.batch_size = 16  # pairs
+    c.stage3.lr = 1e-3
+    c.stage3.warmup = 20
+    c.stage3.weight_decay = 0.0
+    c.stage3.clip = 1.0
+    c.stage3.pair_weight = 2.0
+    c.stage3.reinit = True  # start the head from a fresh init (its features changed)
+    c.stage3.val_pairs = 96
+    c.stage3.log_every = 10
+    c.stage3.eval_every = 200
+    c.stage3.ckpt_every = 200
+    c.stage3.keep = 2
+    c.stage3.time_budget_min = 0.0
     return c

@@ -9,8 +9,8 @@ from c2f_jax.config import get_config
 from c2f_jax.model import Network
 from c2f_jax.training import checkpointing
 from c2f_jax.training.cache import augment_bev, load_scan_set
-from c2f_jax.training.data import AugmentConfig, PairSampler, TripletSampler
-from c2f_jax.training.losses import lazy_triplet, weighted_bce
+from c2f_jax.training.data import AugmentConfig, PairSampler, PlaceSampler, TripletSampler
+from c2f_jax.training.losses import in_batch_lazy_triplet, lazy_triplet, weighted_bce
 from c2f_jax.training.supervision import (
     feature_occupancy,
     overlap_ground_truth,
@@ -135,6 +135,59 @@ def test_lazy_triplet_values():
     )
     with pytest.raises(ValueError, match="reduce_negatives"):
         lazy_triplet(q, pos, neg, reduce_negatives="mean")
+
+
+def test_in_batch_lazy_triplet_matches_explicit_triplets():
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(4, 3, 6)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=-1, keepdims=True)
+    negative = np.array(
+        [[0, 1, 1, 0], [1, 0, 1, 1], [1, 1, 0, 1], [0, 1, 1, 0]], bool
+    )  # place 0 and 3 are close: not negatives of each other
+    for reduce in ("max", "sum"):
+        got = in_batch_lazy_triplet(jnp.asarray(desc), jnp.asarray(negative), 4, 0.3, reduce)
+        per_query = []
+        for b in range(4):
+            pool = desc[negative[b]].reshape(-1, 6)
+            d = np.sum((pool - desc[b, 0]) ** 2, axis=1)
+            hardest = pool[np.argsort(d)[:4]]
+            per_query.append(
+                lazy_triplet(desc[b : b + 1, 0], desc[b : b + 1, 1:], hardest[None], 0.3, reduce)
+            )
+        np.testing.assert_allclose(got, np.mean(per_query), rtol=1e-5)
+
+
+def test_in_batch_lazy_triplet_ignores_missing_negatives():
+    desc = jnp.ones((2, 3, 4)) / 2.0
+    none = jnp.zeros((2, 2), bool)
+    np.testing.assert_allclose(in_batch_lazy_triplet(desc, none, 10), 0.0)
+
+
+def test_place_batches_hold_positives_and_valid_negative_masks(scans):
+    sampler = PlaceSampler(scans, revisit_gap=10)
+    rows, negative = sampler.batch(0, 0, 8)
+    assert rows.shape == (8, 3) and negative.shape == (8, 8)
+    pos = scans.positions
+    for b, row in enumerate(rows):
+        assert np.all(np.linalg.norm(pos[row[1:]] - pos[row[0]], axis=1) < 10.0)
+        for c in np.flatnonzero(negative[b]):
+            q, other = row[0], rows[c, 0]
+            assert scans.seq[q] != scans.seq[other] or np.linalg.norm(pos[q] - pos[other]) > 50
+    assert not negative.diagonal().any()
+    again = sampler.batch(0, 0, 8)
+    np.testing.assert_array_equal(rows, again[0])
+
+
+def test_place_sampler_mines_hard_places(scans):
+    sampler = PlaceSampler(scans, mine_pool=2)
+    desc = np.random.default_rng(1).normal(size=(len(scans), 8)).astype(np.float32)
+    sampler.set_descriptors(desc)
+    rows, _ = sampler.batch(3, 0, 6)
+    for first, second in zip(rows[0::2, 0], rows[1::2, 0]):
+        candidates = np.flatnonzero(sampler._is_negative(first))
+        candidates = candidates[np.isin(candidates, sampler.queries)]
+        d = np.sum((desc[candidates] - desc[first]) ** 2, axis=1)
+        assert second in set(candidates[np.argsort(d)[:2]])
 
 
 def test_pair_batches_are_deterministic_and_consistent(scans):

@@ -92,6 +92,21 @@ def test_end_to_end_triplet_trains_encoder_and_falls(net, params):
     np.testing.assert_array_equal(untouched, jax.tree.leaves(params["overlap"])[0])
 
 
+def test_in_batch_step_trains_and_falls(net, params):
+    rng = np.random.default_rng(1)
+    bev = (rng.random((4, 3, *TINY.voxel.shape)) < 0.05).astype(np.uint8)
+    bev[:, 1:] = bev[:, :1] | (rng.random((4, 2, *TINY.voxel.shape)) < 0.01)
+    negative = ~np.eye(4, dtype=bool)
+    tx = steps.make_optimizer(3e-3, 30, 1, 0.0, 1.0)
+    state = steps.init_state(params, tx, steps.stage_trainable(2, True), 0)
+    step = steps.make_stage2_step(net, tx, 2, train_encoder=True, in_batch_negatives=5)
+    losses = []
+    for _ in range(30):
+        state, out = step(state, {"grids": bev, "negative": negative})
+        losses.append(float(out["loss"]))
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
 def test_resume_matches_uninterrupted_run(params, pairs, stage1, tmp_path):
     tx, step = stage1
     fresh = lambda: steps.init_state(params, tx, steps.STAGE_TRAINABLE[1], 0)  # noqa: E731

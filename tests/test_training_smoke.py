@@ -22,7 +22,7 @@ TINY = get_config("tiny")
 def _tiny(tmp_path: Path):
     c = tiny_config.get_config()
     c.data.cache_dir = str(tmp_path / "cache")
-    for s in (c.stage1, c.stage2):
+    for s in (c.stage1, c.stage2, c.stage3):
         s.steps, s.eval_every, s.ckpt_every = 2, 2, 2
     c.stage2.mine_every = c.stage2.mine_after = 1
     c.export_dir = str(tmp_path / "export")
@@ -50,17 +50,34 @@ def test_smoke_both_stages_and_noop_resume(tmp_path):
     assert len(MetricsLog(workdir / "metrics.jsonl").rows()) == len(rows)
 
 
-def test_stage2_can_train_the_encoder(tmp_path):
+def _changed(a, b) -> bool:
+    a, b = (jax.tree.leaves(jax.tree.map(lambda x: np.asarray(x, np.float16), t)) for t in (a, b))
+    return any(not np.array_equal(x, y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("in_batch", [False, True])
+def test_stage2_can_train_the_encoder_and_stage3_refits_the_head(tmp_path, in_batch):
     c = _tiny(tmp_path)
-    c.stages = "2"
+    c.stages = "2,3"
     c.stage2.train_encoder = True
+    c.stage2.in_batch = in_batch
+    c.stage3.val_pairs = 8
     results = loop.train_and_evaluate(c, tmp_path / "run")
-    assert results["stage2"]["best_step"] == 2
+    assert results["stage2"]["best_step"] == 2 and results["stage3"]["best_step"] == 2
+    rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
+    assert any("val_auc" in r for r in rows if r["stage"] == 3)
     _, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
     init = loop.Network(TINY).init(jax.random.PRNGKey(c.seed))
-    before = [np.asarray(x, np.float16) for x in jax.tree.leaves(init["encoder"])]
-    after = [np.asarray(x, np.float16) for x in jax.tree.leaves(exported["encoder"])]
-    assert any(not np.array_equal(a, b) for a, b in zip(after, before))
+    assert _changed(exported["encoder"], init["encoder"])
+    assert _changed(exported["descriptor"], init["descriptor"])
+    assert _changed(exported["overlap"], init["overlap"])
+    with checkpointing.Checkpointer(tmp_path / "run" / "stage2") as ckpt:
+        stage2 = loop._best_params(ckpt, loop.state_template(c, TINY, 2))
+    jax.tree.map(
+        np.testing.assert_array_equal,
+        exported["encoder"],
+        jax.tree.map(lambda x: np.asarray(x, np.float16).astype(np.float32), stage2["encoder"]),
+    )
 
 
 def test_config_mismatch_is_a_clear_error(tmp_path):

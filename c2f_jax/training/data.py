@@ -212,3 +212,33 @@ class TripletSampler:
                 i = int(rng.choice(self.queries))
             rows.append(np.concatenate([[i], self._positives(i, rng), self._negatives(i, rng)]))
         return np.stack(rows).astype(np.int64)
+
+
+class PlaceSampler(TripletSampler):
+    """Stage-2 batches of places for in-batch negatives: ``[B, 1 + P]`` indices (query, positives)
+    and ``[B, B]`` ``negative`` (place b' may serve as a negative of place b).
+
+    With a descriptor cache (:meth:`set_descriptors`), every other place is drawn among the
+    ``mine_pool`` nearest negatives, in descriptor space, of the place before it, so each batch
+    holds hard negatives; the loss picks the hardest ``negatives`` of each query in the batch.
+    """
+
+    def batch(self, seed: int, step: int, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = step_rng(seed, 2, step)
+        places: list[int] = []
+        while len(places) < batch_size:
+            if places and self.descriptors is not None and len(places) % 2:
+                candidates = np.flatnonzero(self._is_negative(places[-1]))
+                d = np.sum((self.descriptors[candidates] - self.descriptors[places[-1]]) ** 2, 1)
+                pool = candidates[np.argsort(d)[: self.mine_pool]]
+                pool = pool[np.isin(pool, self.queries)]
+                if len(pool):
+                    places.append(int(rng.choice(pool)))
+                    continue
+            if len(self.revisit_queries) and rng.random() < self.revisit_query_fraction:
+                places.append(int(rng.choice(self.revisit_queries)))
+            else:
+                places.append(int(rng.choice(self.queries)))
+        rows = np.stack([np.concatenate([[i], self._positives(i, rng)]) for i in places])
+        negative = np.stack([self._is_negative(i)[places] for i in places])
+        return rows.astype(np.int64), negative

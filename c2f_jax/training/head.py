@@ -1,49 +1,45 @@
-"""Stage 1b: retrain the overlap head alone on frozen encoder features, with similarity attention.
+"""Stage 3: re-fit the overlap head alone on the final (frozen) encoder's features.
 
-    python -m c2f_jax.training.head --init small --export pretrained:small --steps 1200
+    python train.py --config=configs/small.py --workdir=W --config.stages=3 --config.init_from=small
 
-The encoder (and descriptor) of ``--init`` are kept; the overlap head is re-initialised with
-``OverlapConfig.similarity_temperature`` set, and trained on pairs of the simulator's training
-split (weighted per-cell BCE on both maps + a pair-level BCE on tau). Encoder features are
-computed once, so a step costs only the head (~0.1-0.2 s for 16 pairs on 2 CPU cores).
+Needed whenever stage 2 trained the encoder (``stage2.train_encoder``): the stage-1 head no
+longer matches the features. The head is re-initialised (``stage3.reinit``) and trained on
+pairs of the training split (weighted per-cell BCE on both maps + the pair-level BCE on tau);
+encoder features are computed once, so a step costs only the head (~0.1-0.2 s for 16 pairs on
+2 CPU cores). Validation: the AUC of tau between pairs < 10 m apart and pairs > 80 m apart.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import time
+from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-import optax
-from tqdm import tqdm
 
 from c2f_jax.model import Network
 from c2f_jax.overlap import overlap_score
-from c2f_jax.training import checkpointing
-from c2f_jax.training.cache import load_scan_set
-from c2f_jax.training.loop import export_path
-from c2f_jax.training.losses import pair_score_bce, weighted_bce
+from c2f_jax.training import checkpointing as ckpt_lib
+from c2f_jax.training import steps
+from c2f_jax.training.cache import ScanSet
+from c2f_jax.training.data import step_rng
+from c2f_jax.training.metrics_log import MetricsLog
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose
 
-TRAIN = ("sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002")
-VAL = ("sim:proc1900:1900",)
 
-
-def encode_set(net: Network, params, scans, batch: int = 32):
+def encode_set(net: Network, params, scans: ScanSet, batch: int = 32):
     """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`."""
     feats, masks = [], []
     for start in range(0, len(scans), batch):
-        bev = jnp.asarray(scans.bev(np.arange(start, min(start + batch, len(scans)))))
+        bev = scans.bev(np.arange(start, min(start + batch, len(scans))))
         feats.append(np.asarray(net.encode(params, bev)))
         masks.append(np.asarray(net.feature_mask(bev)))
     return np.concatenate(feats), np.concatenate(masks)
 
 
-def sample_pairs(scans, masks, voxel, rng: np.random.Generator, n: int):
-    """``n`` pairs: 40 % within 10 m (other scans), 30 % within 60 m, 30 % farther than 80 m."""
+def sample_pairs(scans: ScanSet, masks, voxel, rng: np.random.Generator, n: int):
+    """``n`` pairs ``(i, j, gt_i, gt_j, distance)``: 40 % within 10 m (other scans), 30 % within
+    60 m, 30 % farther than 80 m or from another sequence (distance inf)."""
     out = []
     while len(out) < n:
         i = int(rng.integers(len(scans)))
@@ -55,103 +51,90 @@ def sample_pairs(scans, masks, voxel, rng: np.random.Generator, n: int):
         elif r < 0.7:
             cand = np.flatnonzero(d < 60)
         else:
-            cand = np.flatnonzero((d > 80) | ~same)
+            cand = np.flatnonzero(d > 80)
         if len(cand) == 0:
             continue
         j = int(rng.choice(cand))
-        rel = planar_relative_pose(scans.poses[i], scans.poses[j])
-        gp, gq = overlap_ground_truth(masks[i], masks[j], rel, voxel)
+        if np.isfinite(d[j]):
+            rel = planar_relative_pose(scans.poses[i], scans.poses[j])
+            gp, gq = overlap_ground_truth(masks[i], masks[j], rel, voxel)
+        else:
+            gp, gq = np.zeros_like(masks[i]), np.zeros_like(masks[j])
         out.append((i, j, gp, gq, d[j]))
-    cols = list(zip(*out))
-    return (
-        np.array(cols[0]),
-        np.array(cols[1]),
-        np.stack(cols[2]),
-        np.stack(cols[3]),
-        np.array(cols[4]),
-    )
+    i, j, gp, gq, d = zip(*out)
+    return np.array(i), np.array(j), np.stack(gp), np.stack(gq), np.array(d)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--init", default="small", help="pretrained name or folder to start from")
-    parser.add_argument(
-        "--export", default=None, help="where to write the result (load_pretrained layout)"
-    )
-    parser.add_argument("--temperature", type=float, default=20.0)
-    parser.add_argument("--steps", type=int, default=1200)
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--pair_weight", type=float, default=2.0)
-    parser.add_argument("--limit", type=int, default=300, help="scans per training source")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+class FeaturePairs:
+    """Stage-3 batches on precomputed features: a pure function of ``(seed, step)``."""
 
-    config, params = checkpointing.load_pretrained(args.init)
-    overlap_cfg = dataclasses.replace(config.overlap, similarity_temperature=args.temperature)
-    config = dataclasses.replace(config, overlap=overlap_cfg)
-    net = Network(config)
-    params = {**params, "overlap": net.init(jax.random.key(args.seed))["overlap"]}
-    train = load_scan_set(list(TRAIN), config.voxel, stride=5, limit=args.limit)
-    val = load_scan_set(list(VAL), config.voxel, stride=5, limit=args.limit // 2)
-    tic = time.time()
-    f_tr, m_tr = encode_set(net, params, train)
-    f_va, m_va = encode_set(net, params, val)
-    print(f"encoded {len(train)} + {len(val)} scans in {time.time() - tic:.0f} s")
+    def __init__(self, net: Network, params, scans: ScanSet):
+        self.scans, self.voxel = scans, net.config.voxel
+        self.feats, self.masks = encode_set(net, params, scans)
 
-    def loss_fn(head, fp, fq, mp, mq, gp, gq):
-        full = {**params, "overlap": head}
-        lp, lq = net.apply_overlap_logits(full, fp, fq, mp, mq)
-        tau = overlap_score(jax.nn.sigmoid(lp), jax.nn.sigmoid(lq), mp, mq)
-        cells = weighted_bce(lp, gp, mp) + weighted_bce(lq, gq, mq)
-        return cells + args.pair_weight * pair_score_bce(tau, gp, gq, mp, mq)
+    def make(self, i, j, gp, gq) -> dict[str, np.ndarray]:
+        f, m = self.feats, self.masks
+        return dict(feat_p=f[i], feat_q=f[j], mask_p=m[i], mask_q=m[j], gt_p=gp, gt_q=gq)
 
-    tx = optax.adam(args.lr)
-    head, opt = params["overlap"], tx.init(params["overlap"])
+    def batch(self, seed: int, step: int, size: int) -> dict[str, np.ndarray]:
+        rng = step_rng(seed, 5, step)
+        i, j, gp, gq, _ = sample_pairs(self.scans, self.masks, self.voxel, rng, size)
+        return self.make(i, j, gp, gq)
 
-    @jax.jit
-    def step(head, opt, *batch):
-        loss, grads = jax.value_and_grad(loss_fn)(head, *batch)
-        updates, opt = tx.update(grads, opt, head)
-        return optax.apply_updates(head, updates), opt, loss
 
-    @jax.jit
-    def scores(head, fp, fq, mp, mq):
-        lp, lq = net.apply_overlap_logits({**params, "overlap": head}, fp, fq, mp, mq)
-        return overlap_score(jax.nn.sigmoid(lp), jax.nn.sigmoid(lq), mp, mq)
-
-    vi, vj, _, _, vd = sample_pairs(val, m_va, config.voxel, np.random.default_rng(99), 96)
-
-    def validate() -> dict:
-        tau = np.asarray(scores(head, f_va[vi], f_va[vj], m_va[vi], m_va[vj]))
-        near, far = tau[vd < 10], tau[vd > 80]
-        return {
-            "tau_near": float(near.mean()),
-            "tau_far": float(far.mean()),
-            "auc": float(np.mean(near[:, None] > far[None, :])),
-        }
-
-    rng = np.random.default_rng(args.seed)
-    history = [{"step": 0, **validate()}]
-    bar = tqdm(range(1, args.steps + 1), desc="overlap head", unit="step")
-    for s in bar:
-        i, j, gp, gq, _ = sample_pairs(train, m_tr, config.voxel, rng, args.batch)
-        head, opt, loss = step(head, opt, f_tr[i], f_tr[j], m_tr[i], m_tr[j], gp, gq)
-        if not np.isfinite(float(loss)):
-            raise FloatingPointError(f"overlap head loss is {float(loss)} at step {s}")
-        bar.set_postfix(loss=f"{float(loss):.3f}")
-        if s % 250 == 0 or s == args.steps:
-            history.append({"step": s, "loss": float(loss), **validate()})
-            print(history[-1])
-    wall = time.time() - tic
-    if args.export:
-        target = export_path(args.export)
-        meta = {"stage": "1b overlap head", "args": vars(args), "history": history, "wall_s": wall}
-        checkpointing.export_pretrained(
-            target, config, {**params, "overlap": head}, meta, "float16"
+def tau_separation(net: Network, params, pairs: FeaturePairs, fixed, chunk: int = 32) -> dict:
+    """Mean tau of near (< 10 m) and far (> 80 m) pairs and the AUC between them."""
+    i, j, gp, gq, d = fixed
+    tau = []
+    for s in range(0, len(i), chunk):
+        b = pairs.make(i[s : s + chunk], j[s : s + chunk], gp[s : s + chunk], gq[s : s + chunk])
+        lp, lq = net.overlap_logits(params, b["feat_p"], b["feat_q"], b["mask_p"], b["mask_q"])
+        prob_p, prob_q = jax.nn.sigmoid(lp), jax.nn.sigmoid(lq)
+        tau.append(np.asarray(overlap_score(prob_p, prob_q, b["mask_p"], b["mask_q"])))
+    tau = np.concatenate(tau)
+    near, far = tau[d < 10], tau[d > 80]
+    if not (len(near) and len(far)):
+        raise ValueError(
+            f"stage 3 validation needs near and far pairs, got {len(near)} and {len(far)}"
         )
-        print(f"exported to {target}")
+    return {
+        "auc": float(np.mean(near[:, None] > far[None, :])),
+        "tau_near": float(near.mean()),
+        "tau_far": float(far.mean()),
+    }
 
 
-if __name__ == "__main__":
-    main()
+def run_stage3(
+    config, model, net, params, train: ScanSet, val: ScanSet, workdir: Path, log: MetricsLog
+) -> tuple[dict, dict]:
+    """Train the overlap head on frozen features; returns ``(best params, summary)``."""
+    from c2f_jax.training import loop
+
+    c = config.stage3
+    if c.reinit:
+        params = {**params, "overlap": net.init(jax.random.PRNGKey(config.seed + 3))["overlap"]}
+    tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
+    fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[3], config.seed + 3)
+    tic = time.time()
+    data, val_data = FeaturePairs(net, params, train), FeaturePairs(net, params, val)
+    rng = step_rng(config.seed, 105, 0)
+    fixed = sample_pairs(val, val_data.masks, model.voxel, rng, c.val_pairs)
+    with ckpt_lib.Checkpointer(workdir / "stage3", max_to_keep=c.keep) as ckpt:
+        abstract = loop._abstract(fresh)
+        state = loop._restore_or_init(ckpt, fresh)
+        state = loop._fit(
+            3,
+            c,
+            state,
+            steps.make_stage1_step(net, tx, False, c.pair_weight, steps.STAGE_TRAINABLE[3]),
+            lambda s: data.batch(config.seed, s, c.batch_size),
+            lambda st: tau_separation(net, st["params"], val_data, fixed),
+            "auc",
+            ckpt,
+            log,
+            workdir,
+            c.batch_size,
+        )
+        best, summary = loop._stage_result(ckpt, abstract, 3, "auc", tic)
+    loop._export(config, model, best, summary)
+    return best, summary

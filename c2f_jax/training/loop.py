@@ -1,4 +1,5 @@
-"""``train_and_evaluate(config, workdir)``: stage 1 (encoder + overlap head), then stage 2 (descriptor).
+"""``train_and_evaluate(config, workdir)``: stage 1 (encoder + overlap head), stage 2 (descriptor,
+optionally with the encoder), stage 3 (the overlap head alone on the final encoder).
 
 Workdir layout::
 
@@ -6,6 +7,7 @@ Workdir layout::
     metrics.jsonl, curves.png
     stage1/{latest,best}/     orbax checkpoints, best.json
     stage2/{latest,best}/ ... features_{train,val}.npy (frozen-encoder feature caches)
+    stage3/{latest,best}/
 """
 
 from __future__ import annotations
@@ -27,7 +29,14 @@ from c2f_jax.model import Network
 from c2f_jax.training import checkpointing as ckpt_lib
 from c2f_jax.training import evaluate, steps
 from c2f_jax.training.cache import ScanSet, load_scan_set, parse_sources
-from c2f_jax.training.data import AugmentConfig, PairSampler, TripletSampler, random_view, step_rng
+from c2f_jax.training.data import (
+    AugmentConfig,
+    PairSampler,
+    PlaceSampler,
+    TripletSampler,
+    random_view,
+    step_rng,
+)
 from c2f_jax.training.metrics_log import MetricsLog, plot_curves
 
 CONFIG_FILE = "config.json"
@@ -407,7 +416,8 @@ def run_stage2(
         data = _BevTriplets(net, train, val, model.voxel, _augment(config), config.seed)
     else:
         data = _FeatureTriplets(net, params, train, val, folder, config)
-    sampler = TripletSampler(
+    in_batch = bool(c.get("in_batch", False))
+    sampler = (PlaceSampler if in_batch else TripletSampler)(
         train,
         c.pos_radius,
         c.neg_radius,
@@ -422,7 +432,10 @@ def run_stage2(
         if c.hard_fraction > 0 and step % c.mine_every == 0 and step >= c.mine_after:
             sampler.set_descriptors(data.train_descriptors(state["params"]))
 
-    def next_batch(step: int) -> np.ndarray:
+    def next_batch(step: int):
+        if in_batch:
+            idx, negative = sampler.batch(config.seed, step, c.batch_size)
+            return {"grids": data.batch(idx, step), "negative": negative}
         return data.batch(sampler.batch(config.seed, step, c.batch_size), step)
 
     def validate(state: dict) -> dict:
@@ -441,6 +454,7 @@ def run_stage2(
             c.positive,
             train_encoder=end_to_end,
             negative_grad=bool(c.get("negative_grad", False)),
+            in_batch_negatives=c.negatives if in_batch else 0,
         )
         state = _fit(
             2,
@@ -455,7 +469,7 @@ def run_stage2(
             workdir,
             c.batch_size,
             on_step=mine,
-            prefetch=end_to_end,
+            prefetch=end_to_end or in_batch,
         )
         best, summary = _stage_result(ckpt, abstract, 2, "recall1", tic)
     _export(config, model, best, summary)
@@ -483,7 +497,7 @@ def export_best(
     workdir = Path(workdir).expanduser().resolve()
     config = load_recorded_config(workdir)
     model = model_config(config)
-    stages = [stage] if stage else [2, 1]
+    stages = [stage] if stage else [3, 2, 1]
     for s in stages:
         folder = workdir / f"stage{s}"
         if not (folder / "best.json").exists():
@@ -510,6 +524,14 @@ def export_best(
     )
 
 
+def _stage_runner(stage: int):
+    if stage == 3:  # head.py builds on this module
+        from c2f_jax.training.head import run_stage3
+
+        return run_stage3
+    return {1: run_stage1, 2: run_stage2}[stage]
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -> dict[str, Any]:
     """Run the configured stages in ``workdir`` (resuming whatever is there); returns stage summaries."""
     workdir = Path(workdir).expanduser().resolve()
@@ -523,17 +545,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     stages = {int(s) for s in str(config.stages).split(",") if s.strip()}
     results: dict[str, Any] = {"train_scans": len(train), "val_scans": len(val)}
     try:
-        if 1 in stages:
-            params, results["stage1"] = run_stage1(
-                config, model, net, params, train, val, workdir, log
-            )
-        elif (workdir / "stage1" / "best.json").exists():
-            with ckpt_lib.Checkpointer(workdir / "stage1") as ckpt:
-                params = _best_params(ckpt, state_template(config, model, 1))
-        if 2 in stages:
-            params, results["stage2"] = run_stage2(
-                config, model, net, params, train, val, workdir, log
-            )
+        for stage in (1, 2, 3):
+            if stage in stages:
+                params, results[f"stage{stage}"] = _stage_runner(stage)(
+                    config, model, net, params, train, val, workdir, log
+                )
+            elif (workdir / f"stage{stage}" / "best.json").exists() and max(stages) > stage:
+                with ckpt_lib.Checkpointer(workdir / f"stage{stage}") as ckpt:
+                    params = _best_params(ckpt, state_template(config, model, stage))
     finally:
         if log.rows():
             plot_curves(log, workdir / "curves.png")

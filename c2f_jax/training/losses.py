@@ -66,6 +66,38 @@ def lazy_triplet(
     return jnp.mean(per_query)
 
 
+def in_batch_lazy_triplet(
+    desc: jax.Array,
+    negative: jax.Array,
+    num_neg: int = 10,
+    margin: float = 0.3,
+    reduce_negatives: str = "max",
+    positive: str = "hardest",
+) -> jax.Array:
+    """Lazy triplet over a batch of places ``desc`` ``[B, 1 + P, D]`` (query, positives).
+
+    The negatives of query ``b`` are the ``num_neg`` nearest scans of the places ``b'`` with
+    ``negative[b, b']`` ``[B, B]``; fewer valid ones leave the rest out of the hinge.
+    """
+    if positive not in ("hardest", "best"):
+        raise ValueError(f"positive must be 'hardest' or 'best', got {positive!r}")
+    b, m, _ = desc.shape
+    pool = desc.reshape(b * m, -1)
+    d = jnp.sum((desc[:, 0, None, :] - pool[None]) ** 2, axis=-1)
+    valid = jnp.repeat(negative, m, axis=1)
+    order = jnp.argsort(jnp.where(valid, d, jnp.inf), axis=1)[:, :num_neg]
+    hard = jnp.take_along_axis(d, order, axis=1)
+    hard_valid = jnp.take_along_axis(valid, order, axis=1)
+    d_pos = squared_distance(desc[:, 0], desc[:, 1:])
+    d_pos = jnp.max(d_pos, axis=1) if positive == "hardest" else jnp.min(d_pos, axis=1)
+    hinge = jnp.where(hard_valid, jax.nn.relu(margin + d_pos[:, None] - hard), 0.0)
+    if reduce_negatives == "max":
+        return jnp.mean(jnp.max(hinge, axis=1))
+    if reduce_negatives == "sum":
+        return jnp.mean(jnp.sum(hinge, axis=1))
+    raise ValueError(f"reduce_negatives must be 'max' or 'sum', got {reduce_negatives!r}")
+
+
 def pair_score_bce(
     tau: jax.Array, gt_p: jax.Array, gt_q: jax.Array, mask_p: jax.Array, mask_q: jax.Array
 ) -> jax.Array:

@@ -15,9 +15,14 @@ import optax
 
 from c2f_jax.model import Network
 from c2f_jax.overlap import overlap_score
-from c2f_jax.training.losses import lazy_triplet, pair_score_bce, weighted_bce
+from c2f_jax.training.losses import (
+    in_batch_lazy_triplet,
+    lazy_triplet,
+    pair_score_bce,
+    weighted_bce,
+)
 
-STAGE_TRAINABLE = {1: ("encoder", "overlap"), 2: ("descriptor",)}
+STAGE_TRAINABLE = {1: ("encoder", "overlap"), 2: ("descriptor",), 3: ("overlap",)}
 
 
 def stage_trainable(stage: int, train_encoder: bool = False) -> tuple[str, ...]:
@@ -82,10 +87,15 @@ def overlap_loss(
 ):
     """Weighted BCE of both sides of the pairs in ``batch`` (+ ``pair_weight`` x the pair-level
     BCE of tau, :func:`~c2f_jax.training.losses.pair_score_bce`); returns
-    ``(loss, (logits_p, logits_q))``."""
-    b = batch["bev_p"].shape[0]
-    feat = net.apply_encode(params, jnp.concatenate([batch["bev_p"], batch["bev_q"]]))
-    lp, lq = net.apply_overlap_logits(params, feat[:b], feat[b:], batch["mask_p"], batch["mask_q"])
+    ``(loss, (logits_p, logits_q))``. ``batch`` holds BEV grids ``bev_p``/``bev_q`` or, for the
+    head alone, encoder features ``feat_p``/``feat_q``."""
+    if "feat_p" in batch:
+        feat_p, feat_q = batch["feat_p"], batch["feat_q"]
+    else:
+        b = batch["bev_p"].shape[0]
+        feat = net.apply_encode(params, jnp.concatenate([batch["bev_p"], batch["bev_q"]]))
+        feat_p, feat_q = feat[:b], feat[b:]
+    lp, lq = net.apply_overlap_logits(params, feat_p, feat_q, batch["mask_p"], batch["mask_q"])
     loss = 0.5 * (
         weighted_bce(lp, batch["gt_p"], batch["mask_p"], per_sample=per_sample)
         + weighted_bce(lq, batch["gt_q"], batch["mask_q"], per_sample=per_sample)
@@ -102,8 +112,10 @@ def make_stage1_step(
     tx: optax.GradientTransformation,
     per_sample: bool = False,
     pair_weight: float = 0.0,
+    trainable: tuple[str, ...] = STAGE_TRAINABLE[1],
 ):
-    trainable = STAGE_TRAINABLE[1]
+    """The overlap step: stage 1 on BEV pairs, or with ``trainable=("overlap",)`` the head alone
+    on feature pairs (stage 3)."""
 
     @functools.partial(jax.jit, donate_argnums=0)
     def step(state: dict, batch: dict):
@@ -151,6 +163,19 @@ def end_to_end_triplet_loss(
     return lazy_triplet(anchors[:, 0], anchors[:, 1:], negatives, **kwargs)
 
 
+def in_batch_triplet_loss(
+    net: Network, params: dict, batch: dict, num_neg: int, from_bev: bool, **kwargs
+) -> jax.Array:
+    """Lazy triplet with in-batch negatives: ``batch["grids"]`` ``[B, 1 + P, ...]`` BEV grids
+    (``from_bev``) or cached features, ``batch["negative"]`` ``[B, B]`` (see ``PlaceSampler``)."""
+    grids = batch["grids"]
+    b, m = grids.shape[:2]
+    flat = grids.reshape(b * m, *grids.shape[2:])
+    feat = net.apply_encode(params, flat) if from_bev else flat.astype(jnp.float32)
+    desc = net.apply_describe(params, feat).reshape(b, m, -1)
+    return in_batch_lazy_triplet(desc, batch["negative"], num_neg, **kwargs)
+
+
 def make_stage2_step(
     net: Network,
     tx: optax.GradientTransformation,
@@ -160,17 +185,24 @@ def make_stage2_step(
     positive: str = "hardest",
     train_encoder: bool = False,
     negative_grad: bool = False,
+    in_batch_negatives: int = 0,
 ):
     """The stage-2 step: on cached features ``[B, 1+P+N, h, w, C]``, or with ``train_encoder``
-    on BEV grids ``[B, 1+P+N, X, Y, Z]`` (encoder + descriptor trained)."""
+    on BEV grids ``[B, 1+P+N, X, Y, Z]`` (encoder + descriptor trained). With
+    ``in_batch_negatives = N > 0`` the batch is ``{"grids": [B, 1+P, ...], "negative": [B, B]}``
+    and each query's N hardest in-batch negatives are used."""
     trainable = stage_trainable(2, train_encoder)
 
     @functools.partial(jax.jit, donate_argnums=0)
-    def step(state: dict, batch: jax.Array):
+    def step(state: dict, batch):
         def loss_fn(train):
             _, frozen = _split(state["params"], trainable)
             params = {**frozen, **train}
             kwargs = dict(margin=margin, reduce_negatives=reduce_negatives, positive=positive)
+            if in_batch_negatives:
+                return in_batch_triplet_loss(
+                    net, params, batch, in_batch_negatives, train_encoder, **kwargs
+                )
             if train_encoder:
                 return end_to_end_triplet_loss(net, params, batch, num_pos, negative_grad, **kwargs)
             return triplet_loss(net, params, batch, num_pos, **kwargs)
