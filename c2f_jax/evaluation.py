@@ -136,7 +136,11 @@ def run_sequence(
 
 
 class ScanContextBaseline:
-    """Collects Scan Context descriptors during the pass, then ranks with the same protocol."""
+    """Collects Scan Context descriptors during the pass, then ranks with the same protocol.
+
+    The ring-key search keeps ``candidates`` scans, or 1 % of the sequence if that is more, so
+    Recall@1% ranks as deep as the metric asks.
+    """
 
     def __init__(self, exclude: int, candidates: int = metrics.RECALL_NS[-1]):
         from c2f_jax.baselines import scan_context
@@ -153,7 +157,9 @@ class ScanContextBaseline:
 
     def metrics(self, positions_2d: np.ndarray, radius: float) -> dict[str, Any]:
         start = time.perf_counter()
-        ranked, dists = self._sc.retrieve(np.stack(self.descriptors), self.config)
+        depth = max(self.config.candidates, metrics.one_percent(len(positions_2d)))
+        config = dataclasses.replace(self.config, candidates=depth)
+        ranked, dists = self._sc.retrieve(np.stack(self.descriptors), config)
         seconds = time.perf_counter() - start
         queries = np.arange(self.config.exclude + 1, len(ranked))
         out = metrics.place_recognition_metrics(

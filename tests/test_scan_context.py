@@ -95,3 +95,26 @@ def test_evaluate_on_a_simulated_loop():
     result = evaluate(seq, ScanContextConfig(exclude=10), progress=False)
     assert result["num_revisits"] > 40
     assert result["recall_at_1"] > 0.5
+
+
+def test_baseline_ranks_as_deep_as_recall_at_one_percent():
+    import types
+
+    from c2f_jax.baselines import scan_context as sc
+    from c2f_jax.evaluation import ScanContextBaseline
+
+    rng = np.random.default_rng(0)
+    n = 400  # Recall@1% needs the top 4
+    baseline = ScanContextBaseline(exclude=5, candidates=2)
+    baseline.descriptors = list(rng.random((n, CFG.rings, CFG.sectors)).astype(np.float32))
+    baseline.seconds = [0.0] * n
+    depths = []
+
+    def spy(descs, config):
+        depths.append(config.candidates)
+        return sc.retrieve(descs, config)
+
+    baseline._sc = types.SimpleNamespace(retrieve=spy)
+    positions = np.stack([np.arange(n) * 3.0, np.zeros(n)], axis=1)
+    baseline.metrics(positions, radius=10.0)
+    assert depths == [4]
