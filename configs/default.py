@@ -79,12 +79,12 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage2.mine_pool = 50
     c.stage2.mine_every = 50
     c.stage2.mine_after = 50
-    c.stage2.train_encoder = (
-        False  # True: train encoder + descriptor on BEV grids (no feature cache)
-    )
-    c.stage2.negative_grad = (
-        False  # with train_encoder: negatives also back-propagate into the encoder
-    )
+    # True: train encoder + descriptor on augmented BEV grids (no feature cache)
+    c.stage2.train_encoder = False
+    # negatives from the other places of the batch (batch_size = places, 2 positives each)
+    c.stage2.in_batch = False
+    # with train_encoder (not in_batch): negatives also back-propagate into the encoder
+    c.stage2.negative_grad = False
     c.stage2.feature_views = 1  # cached encoder views per scan (view >= 1: random yaw / occlusion)
     c.stage2.log_every = 5
     c.stage2.eval_every = 100
