@@ -299,8 +299,13 @@ def tables(report: dict) -> str:
             "|---|---|",
             f"| Ours-CF, measured | {c['cf_measured_s'] / 60:.1f} min |",
             f"| Exhaustive (BEVNet-style), extrapolated | {c['exhaustive_extrapolated_s'] / 3600:.2f} h |",
-            f"| Every scan ({c['full_rate_scans']} scans, exclusion 50), Ours-CF, extrapolated | {c['cf_full_rate_extrapolated_s'] / 60:.1f} min |",
-            f"| Every scan, exhaustive ({c['full_rate_pairs']} pairs), extrapolated | {c['exhaustive_full_rate_extrapolated_s'] / 3600:.1f} h |",
+        ]
+        if c["scans"] != c["full_rate_scans"]:
+            lines += [
+                f"| Every scan ({c['full_rate_scans']} scans, exclusion 50), Ours-CF, extrapolated | {c['cf_full_rate_extrapolated_s'] / 60:.1f} min |",
+                f"| Every scan, exhaustive ({c['full_rate_pairs']} pairs), extrapolated | {c['exhaustive_full_rate_extrapolated_s'] / 3600:.1f} h |",
+            ]
+        lines += [
             "",
             c["note"]
             + f"; {c['per_pair_ms_exhaustive']:.2f} ms per pair, front end {c['front_end_ms_per_scan']:.1f} ms per scan.",
