@@ -1,10 +1,12 @@
-"""The shipped ``small`` model: the run that produced c2f_jax/pretrained/small/.
+"""The shipped ``small`` model: the recipe that produced c2f_jax/pretrained/small/.
 
     python train.py --config=configs/small.py --workdir=.cache/runs/small
 
-Sized for about an hour on a shared 2-core CPU (stage 1 ~30 min, stage 2 ~25 min with its
-feature cache); each stage exports its best weights to c2f_jax/pretrained/small/ when it ends.
-See c2f_jax/pretrained/small/TRAINING.md for the measured curves.
+Stage 1 (encoder + overlap head, similarity attention), stage 2 (descriptor on frozen
+features), stage 3 (overlap head re-fitted on the final encoder): about 23 min on this 2-core
+CPU. Each stage exports its best weights to c2f_jax/pretrained/small/ when it ends (the shipped
+ones were made in two runs, stages 1-2 then 3, which this one command repeats); see
+c2f_jax/pretrained/small/TRAINING.md for the curves.
 """
 
 from configs import default
@@ -14,6 +16,9 @@ def get_config():
     c = default.get_config()
     c.model = "small"
     c.export_dir = "pretrained:small"
+    c.stages = "1,2,3"
+    c.data.val = "sim:proc1900:1900,sim:proc1901:1901"
+    c.data.val_stride = 5  # 1200 scans, 300 revisit queries
     c.augment.yaw_prob = 0.3  # the overlap head learns far faster on mostly native orientations
     s1, s2 = c.stage1, c.stage2
     s1.far_fraction = 0.5  # half the pairs share no place: forces the head to use the partner
@@ -24,5 +29,5 @@ def get_config():
     s2.scan_stride = 2
     s2.reduce_negatives = "sum"  # the lazy (max) form stalls at loss = margin from this init
     s2.eval_every, s2.ckpt_every, s2.mine_every, s2.mine_after = 100, 50, 50, 50
-    s2.time_budget_min = 25.0
+    s2.time_budget_min = 14.0
     return c

@@ -36,8 +36,15 @@ class MetricsLog:
             f.write(json.dumps(clean) + "\n")
 
 
+PANELS = {
+    1: [(1, "loss", "stage 1: overlap loss"), (1, "val_iou", "stage 1: validation IoU")],
+    2: [(2, "loss", "stage 2: triplet loss"), (2, "val_recall1", "stage 2: validation Recall@1")],
+    3: [(3, "loss", "stage 3: overlap head loss"), (3, "val_auc", "stage 3: validation tau AUC")],
+}
+
+
 def plot_curves(log: MetricsLog, path: str | Path) -> Path:
-    """Stage-1 loss and validation IoU, stage-2 loss and validation Recall@1, as one PNG."""
+    """Loss and validation curves of the stages present in ``log`` (two panels each), as one PNG."""
     import matplotlib
     import numpy as np
 
@@ -45,13 +52,9 @@ def plot_curves(log: MetricsLog, path: str | Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows = log.rows()
-    panels = [
-        (1, "loss", "stage 1: weighted BCE"),
-        (1, "val_iou", "stage 1: validation IoU"),
-        (2, "loss", "stage 2: triplet loss"),
-        (2, "val_recall1", "stage 2: validation Recall@1"),
-    ]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    stages = sorted({r["stage"] for r in rows if "stage" in r} & set(PANELS)) or [1, 2]
+    panels = [panel for stage in stages for panel in PANELS[stage]]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.5))
     for ax, (stage, key, title) in zip(axes, panels):
         pts = [
             (r["step"], r[key]) for r in rows if r.get("stage") == stage and r.get(key) is not None
