@@ -1,4 +1,5 @@
-"""Train the c2f-jax networks: stage 1 (encoder + overlap head), stage 2 (descriptor head).
+"""Train the c2f-jax networks: stage 1 (encoder + overlap head), stage 2 (descriptor head),
+stage 3 (overlap head re-fitted on the final encoder).
 
 python train.py --config=configs/small.py --workdir=.cache/runs/small [--config.stage1.lr=3e-4]
 python train.py --workdir=.cache/runs/small        # resume with the recorded config

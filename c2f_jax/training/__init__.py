@@ -1,4 +1,4 @@
-"""Training: ground-truth overlap maps, losses, sampling, the two-stage loop, checkpoints."""
+"""Training: ground-truth overlap maps, losses, sampling, the three-stage loop, checkpoints."""
 
 from c2f_jax.training.checkpointing import load_pretrained
 
