@@ -301,6 +301,40 @@ def test_kitti360_errors(tmp_path):
 # --- generic folder ----------------------------------------------------------------------------
 
 
+def lzf_compress(raw: bytes) -> bytes:
+    """A small greedy LZF encoder (literal runs + back references), to feed the reader."""
+    out, literal, seen, i = bytearray(), bytearray(), {}, 0
+
+    def flush():
+        for k in range(0, len(literal), 32):
+            chunk = literal[k : k + 32]
+            out.append(len(chunk) - 1)
+            out.extend(chunk)
+        literal.clear()
+
+    while i < len(raw):
+        j = seen.get(raw[i : i + 3]) if i + 3 <= len(raw) else None
+        if i + 3 <= len(raw):
+            seen[raw[i : i + 3]] = i
+        if j is not None and 0 < i - j <= 8192:
+            length = 3
+            while i + length < len(raw) and length < 264 and raw[j + length] == raw[i + length]:
+                length += 1
+            flush()
+            back, stored = i - j - 1, length - 2
+            if stored < 7:
+                out.append((stored << 5) | (back >> 8))
+            else:
+                out.extend([(7 << 5) | (back >> 8), stored - 7])
+            out.append(back & 0xFF)
+            i += length
+        else:
+            literal.append(raw[i])
+            i += 1
+    flush()
+    return bytes(out)
+
+
 def pcd_bytes(data: np.ndarray, mode: str) -> bytes:
     header = (
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
@@ -309,6 +343,10 @@ def pcd_bytes(data: np.ndarray, mode: str) -> bytes:
     ).encode()
     if mode == "binary":
         return header + data.astype("<f4").tobytes()
+    if mode == "binary_compressed":
+        raw = np.ascontiguousarray(data.astype("<f4").T).tobytes()
+        packed = lzf_compress(raw)
+        return header + np.array([len(packed), len(raw)], "<u4").tobytes() + packed
     return header + "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
 
 
@@ -330,6 +368,7 @@ def ply_bytes(data: np.ndarray, fmt: str) -> bytes:
         ("a.npy", lambda p, d: np.save(p, d)),
         ("a.pcd", lambda p, d: p.write_bytes(pcd_bytes(d, "ascii"))),
         ("b.pcd", lambda p, d: p.write_bytes(pcd_bytes(d, "binary"))),
+        ("c.pcd", lambda p, d: p.write_bytes(pcd_bytes(d, "binary_compressed"))),
         ("a.ply", lambda p, d: p.write_bytes(ply_bytes(d, "ascii"))),
         ("b.ply", lambda p, d: p.write_bytes(ply_bytes(d, "binary_little_endian"))),
         ("c.ply", lambda p, d: p.write_bytes(ply_bytes(d, "binary_big_endian"))),
@@ -341,6 +380,28 @@ def test_point_file_formats(tmp_path, name, writer):
     points, intensity = read_scan(tmp_path / name)
     np.testing.assert_array_equal(points, data[:, :3])
     np.testing.assert_array_equal(intensity, data[:, 3])
+
+
+def test_lzf_back_references_and_overlapping_copies():
+    from c2f_jax.datasets.pointfiles import lzf_decompress
+
+    # literal "abc", then 6 bytes from 3 back (overlapping copy), then 9 (long form) from 9 back
+    stream = bytes([2, *b"abc", 4 << 5, 2, 7 << 5, 0, 8])
+    assert lzf_decompress(stream, 18) == b"abc" * 6
+    with pytest.raises(DatasetError, match="corrupt LZF data"):
+        lzf_decompress(bytes([1 << 5, 5]), 3)
+    with pytest.raises(DatasetError, match="unpacks to 3 bytes, expected 4"):
+        lzf_decompress(bytes([2, *b"abc"]), 4)
+
+
+def test_binary_compressed_pcd_of_a_real_sized_scan(tmp_path):
+    rng = np.random.default_rng(5)
+    data = cloud(rng, 2000)
+    data[:, 3] = np.round(data[:, 3], 1)  # repeated values: the encoder emits back references
+    (tmp_path / "s.pcd").write_bytes(pcd_bytes(data, "binary_compressed"))
+    points, intensity = read_scan(tmp_path / "s.pcd")
+    np.testing.assert_array_equal(points, data[:, :3].astype(np.float32))
+    np.testing.assert_array_equal(intensity, data[:, 3].astype(np.float32))
 
 
 def test_npy_xyz_only_and_bad_shape(tmp_path):
@@ -355,11 +416,12 @@ def test_npy_xyz_only_and_bad_shape(tmp_path):
     (tmp_path / "c.pcd").write_bytes(pcd_bytes(np.zeros((3, 4)), "binary")[:-8])
     with pytest.raises(DatasetError, match=r"c\.pcd: binary PCD data holds 40 bytes"):
         read_scan(tmp_path / "c.pcd")
-    (tmp_path / "d.pcd").write_bytes(pcd_bytes(np.zeros((3, 4)), "binary_compressed"))
-    with pytest.raises(
-        DatasetError, match=r"d\.pcd: PCD 'DATA binary_compressed' is not supported"
-    ):
+    (tmp_path / "d.pcd").write_bytes(pcd_bytes(np.zeros((3, 4)), "binary_lzma"))
+    with pytest.raises(DatasetError, match=r"d\.pcd: PCD 'DATA binary_lzma' is not supported"):
         read_scan(tmp_path / "d.pcd")
+    (tmp_path / "g.pcd").write_bytes(pcd_bytes(np.zeros((3, 4)), "binary_compressed")[:-2])
+    with pytest.raises(DatasetError, match=r"g\.pcd: binary_compressed PCD is truncated"):
+        read_scan(tmp_path / "g.pcd")
     short = ply_bytes(np.zeros((3, 4)), "ascii").splitlines(keepends=True)[:-1]
     (tmp_path / "e.ply").write_bytes(b"".join(short))
     with pytest.raises(DatasetError, match=r"e\.ply: header announces 3 points, data has 2 lines"):

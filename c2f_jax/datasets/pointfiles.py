@@ -4,7 +4,8 @@ Each reader returns ``(points [N, 3] float32, intensity [N] float32 | None)``.
 
 - ``.npy``: ``[N, 3]`` (x, y, z) or ``[N, 4]`` (x, y, z, intensity).
 - ``.pcd``: header ``FIELDS``/``SIZE``/``TYPE``/``COUNT``/``WIDTH``/``HEIGHT``/``POINTS``/``DATA``
-  with ``DATA ascii`` or ``DATA binary``; needs fields ``x y z``, optional ``intensity``.
+  with ``DATA ascii``, ``binary`` or ``binary_compressed`` (LZF, fields stored one after the
+  other); needs fields ``x y z``, optional ``intensity``.
 - ``.ply``: ``format ascii 1.0`` or ``binary_little_endian 1.0`` (big endian too), element
   ``vertex`` with properties ``x y z`` and optional ``intensity``.
 """
@@ -116,6 +117,10 @@ def read_pcd(path: PathLike) -> Points:
             )
         data = np.frombuffer(raw, dtype=dtype, count=n_points, offset=offset)
         return _split_fields(data, fields, path)
+    if mode == "binary_compressed":
+        return _split_fields(
+            _pcd_compressed_columns(path, raw, offset, dtype, n_points), fields, path
+        )
     if mode == "ascii":
         table = _ascii_rows(path, raw[offset:], sum(int(c) for c in counts), n_points)
         columns, start = {}, 0
@@ -123,7 +128,74 @@ def read_pcd(path: PathLike) -> Points:
             columns[name] = table[:, start : start + int(c)][:, 0]
             start += int(c)
         return _split_fields(columns, fields, path)
-    raise DatasetError(f"{path}: PCD 'DATA {mode}' is not supported (use ascii or binary)")
+    raise DatasetError(
+        f"{path}: PCD 'DATA {mode}' is not supported (use ascii, binary or binary_compressed)"
+    )
+
+
+def _pcd_compressed_columns(
+    path: Path, raw: bytes, offset: int, dtype: np.dtype, n_points: int
+) -> dict[str, np.ndarray]:
+    """Columns of a ``binary_compressed`` body: two uint32 sizes, then LZF of the field-major data."""
+    if len(raw) - offset < 8:
+        raise DatasetError(f"{path}: binary_compressed PCD has no size words after the header")
+    packed, size = (int(v) for v in np.frombuffer(raw, "<u4", count=2, offset=offset))
+    if size != n_points * dtype.itemsize:
+        raise DatasetError(
+            f"{path}: binary_compressed PCD unpacks to {size} bytes, "
+            f"{n_points} points of {dtype.itemsize} bytes need {n_points * dtype.itemsize}"
+        )
+    body = raw[offset + 8 : offset + 8 + packed]
+    if len(body) < packed:
+        raise DatasetError(
+            f"{path}: binary_compressed PCD is truncated ({len(body)} of {packed} bytes)"
+        )
+    data = lzf_decompress(body, size, str(path))
+    columns, start = {}, 0
+    for name in dtype.names:
+        field = dtype.fields[name][0]
+        base, count = field.base, int(np.prod(field.shape)) if field.shape else 1
+        column = np.frombuffer(data, base, count=n_points * count, offset=start)
+        columns[name] = column.reshape(n_points, count)[:, 0]
+        start += n_points * count * base.itemsize
+    return columns
+
+
+def lzf_decompress(data: bytes, size: int, source: str = "LZF data") -> bytes:
+    """Decode an LZF stream (literal runs and back references) into exactly ``size`` bytes."""
+    out = bytearray()
+    ip, n = 0, len(data)
+    try:
+        while ip < n:
+            ctrl = data[ip]
+            ip += 1
+            if ctrl < 32:
+                run = data[ip : ip + ctrl + 1]
+                if len(run) != ctrl + 1:
+                    raise IndexError("literal run past the end")
+                out += run
+                ip += ctrl + 1
+                continue
+            length = ctrl >> 5
+            if length == 7:
+                length += data[ip]
+                ip += 1
+            back = ((ctrl & 0x1F) << 8) + data[ip] + 1
+            ip += 1
+            length += 2
+            ref = len(out) - back
+            if ref < 0:
+                raise IndexError("back reference before the start")
+            if back >= length:
+                out += out[ref : ref + length]
+            else:
+                for k in range(length):
+                    out.append(out[ref + k])
+    except IndexError as err:
+        raise DatasetError(f"{source}: corrupt LZF data at byte {ip} ({err})") from err
+    if len(out) != size:
+        raise DatasetError(f"{source}: LZF data unpacks to {len(out)} bytes, expected {size}")
+    return bytes(out)
 
 
 def _ascii_rows(path: Path, body: bytes, width: int, n_rows: int) -> np.ndarray:
