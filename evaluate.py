@@ -24,7 +24,7 @@ flags.DEFINE_string(
     "KITTI trajectory to drive; for folder, an optional subfolder of --root.",
 )
 flags.DEFINE_integer(
-    "stride", None, "Use every stride-th scan (default: 2 for sim, the demo; else 1)."
+    "stride", None, "Use every stride-th scan (default: 1)."
 )
 flags.DEFINE_integer("limit", None, "Use at most this many scans.")
 flags.DEFINE_string("checkpoint", "small", "Shipped weights name, a weights folder, or 'random'.")

@@ -32,7 +32,7 @@ from c2f_jax.pipeline import (
 
 DEMO_TRAJECTORY = "07"
 DEFAULT_SEQUENCE = {"sim": DEMO_TRAJECTORY, "kitti": "00", "kitti360": "0009", "folder": None}
-DEMO_STRIDE = 2  # 551 scans: renders and runs in a few minutes on a 2-core CPU
+DEMO_STRIDE = 1  # all 1101 scans of 07 (161 revisit queries): about 3 minutes on a 2-core CPU
 RANDOM_CHECKPOINT = "random"
 
 
