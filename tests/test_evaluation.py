@@ -1,6 +1,7 @@
 """End-to-end evaluation on a tiny toy sequence: results folder, metrics, bad inputs."""
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -193,12 +194,15 @@ def test_cli_reports_bad_input_without_a_traceback(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
-def test_demo_sequence_is_strided_sim_07():
+def test_demo_sequence_is_sim_07_at_the_demo_stride():
     config = evaluation.EvalConfig(limit=3).resolved()
     assert (config.dataset, config.sequence, config.stride) == ("sim", "07", evaluation.DEMO_STRIDE)
     seq = evaluation.load_sequence(config)  # renders lazily: nothing is rendered here
     kitti = np.loadtxt(REPO / "c2f_jax" / "data" / "kitti" / "poses" / "07.txt")[:, [3, 11]]
-    np.testing.assert_allclose(seq.positions_2d, kitti[[0, 2, 4]], atol=1e-6)
+    frames = np.arange(3) * evaluation.DEMO_STRIDE
+    np.testing.assert_allclose(seq.positions_2d, kitti[frames], atol=1e-6)
+    strided = evaluation.load_sequence(dataclasses.replace(config, stride=2))
+    np.testing.assert_allclose(strided.positions_2d, kitti[[0, 2, 4]], atol=1e-6)
     assert evaluation.EvalConfig(dataset="kitti").resolved().sequence == "00"
     assert evaluation.EvalConfig(dataset="kitti").resolved().stride == 1
 
