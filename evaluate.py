@@ -23,9 +23,7 @@ flags.DEFINE_string(
     "Sequence id (default sim: 07, the demo; kitti: 00; kitti360: 0009). For sim, the shipped "
     "KITTI trajectory to drive; for folder, an optional subfolder of --root.",
 )
-flags.DEFINE_integer(
-    "stride", None, "Use every stride-th scan (default: 1)."
-)
+flags.DEFINE_integer("stride", None, "Use every stride-th scan (default: 1).")
 flags.DEFINE_integer("limit", None, "Use at most this many scans.")
 flags.DEFINE_string("checkpoint", "small", "Shipped weights name, a weights folder, or 'random'.")
 flags.DEFINE_string("model", None, "Model preset (paper/small/tiny); must match the checkpoint.")
