@@ -35,6 +35,34 @@ def squared_distance(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.sum((a[:, None, :] - b) ** 2, axis=-1)
 
 
+def _triplet_hinge(
+    d_pos: jax.Array,
+    d_neg: jax.Array,
+    margin: float,
+    reduce_negatives: str,
+    positive: str,
+    valid: jax.Array | None = None,
+) -> jax.Array:
+    """Mean over queries of ``[margin + d_pos - d_neg]_+`` from distances ``[B, P]``, ``[B, N]``
+    (``valid`` ``[B, N]``: negatives that count)."""
+    if positive == "hardest":
+        d_pos = jnp.max(d_pos, axis=1)
+    elif positive == "best":
+        d_pos = jnp.min(d_pos, axis=1)
+    else:
+        raise ValueError(f"positive must be 'hardest' or 'best', got {positive!r}")
+    hinge = jax.nn.relu(margin + d_pos[:, None] - d_neg)
+    if valid is not None:
+        hinge = jnp.where(valid, hinge, 0.0)
+    if reduce_negatives == "max":
+        per_query = jnp.max(hinge, axis=1)
+    elif reduce_negatives == "sum":
+        per_query = jnp.sum(hinge, axis=1)
+    else:
+        raise ValueError(f"reduce_negatives must be 'max' or 'sum', got {reduce_negatives!r}")
+    return jnp.mean(per_query)
+
+
 def lazy_triplet(
     query: jax.Array,
     positives: jax.Array,
@@ -49,21 +77,13 @@ def lazy_triplet(
     term is the largest (``hardest``) or smallest (``best``) query-positive squared distance;
     hinge ``[margin + d_pos - d_neg]_+`` is reduced over negatives by ``max`` (lazy) or ``sum``.
     """
-    d_pos = squared_distance(query, positives)
-    if positive == "hardest":
-        d_pos = jnp.max(d_pos, axis=1)
-    elif positive == "best":
-        d_pos = jnp.min(d_pos, axis=1)
-    else:
-        raise ValueError(f"positive must be 'hardest' or 'best', got {positive!r}")
-    hinge = jax.nn.relu(margin + d_pos[:, None] - squared_distance(query, negatives))
-    if reduce_negatives == "max":
-        per_query = jnp.max(hinge, axis=1)
-    elif reduce_negatives == "sum":
-        per_query = jnp.sum(hinge, axis=1)
-    else:
-        raise ValueError(f"reduce_negatives must be 'max' or 'sum', got {reduce_negatives!r}")
-    return jnp.mean(per_query)
+    return _triplet_hinge(
+        squared_distance(query, positives),
+        squared_distance(query, negatives),
+        margin,
+        reduce_negatives,
+        positive,
+    )
 
 
 def in_batch_lazy_triplet(
@@ -79,23 +99,18 @@ def in_batch_lazy_triplet(
     The negatives of query ``b`` are the ``num_neg`` nearest scans of the places ``b'`` with
     ``negative[b, b']`` ``[B, B]``; fewer valid ones leave the rest out of the hinge.
     """
-    if positive not in ("hardest", "best"):
-        raise ValueError(f"positive must be 'hardest' or 'best', got {positive!r}")
     b, m, _ = desc.shape
-    pool = desc.reshape(b * m, -1)
-    d = jnp.sum((desc[:, 0, None, :] - pool[None]) ** 2, axis=-1)
+    d = squared_distance(desc[:, 0], desc.reshape(1, b * m, -1))
     valid = jnp.repeat(negative, m, axis=1)
     order = jnp.argsort(jnp.where(valid, d, jnp.inf), axis=1)[:, :num_neg]
-    hard = jnp.take_along_axis(d, order, axis=1)
-    hard_valid = jnp.take_along_axis(valid, order, axis=1)
-    d_pos = squared_distance(desc[:, 0], desc[:, 1:])
-    d_pos = jnp.max(d_pos, axis=1) if positive == "hardest" else jnp.min(d_pos, axis=1)
-    hinge = jnp.where(hard_valid, jax.nn.relu(margin + d_pos[:, None] - hard), 0.0)
-    if reduce_negatives == "max":
-        return jnp.mean(jnp.max(hinge, axis=1))
-    if reduce_negatives == "sum":
-        return jnp.mean(jnp.sum(hinge, axis=1))
-    raise ValueError(f"reduce_negatives must be 'max' or 'sum', got {reduce_negatives!r}")
+    return _triplet_hinge(
+        squared_distance(desc[:, 0], desc[:, 1:]),
+        jnp.take_along_axis(d, order, axis=1),
+        margin,
+        reduce_negatives,
+        positive,
+        jnp.take_along_axis(valid, order, axis=1),
+    )
 
 
 def pair_score_bce(
