@@ -23,6 +23,7 @@ from c2f_jax.training import checkpointing as ckpt_lib
 from c2f_jax.training import steps
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
+from c2f_jax.training.evaluate import padded_map
 from c2f_jax.training.metrics_log import MetricsLog
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose
 
@@ -32,8 +33,8 @@ def encode_set(net: Network, params, scans: ScanSet, batch: int = 32):
     feats, masks = [], []
     for start in range(0, len(scans), batch):
         bev = scans.bev(np.arange(start, min(start + batch, len(scans))))
-        feats.append(np.asarray(net.encode(params, bev)))
-        masks.append(np.asarray(net.feature_mask(bev)))
+        feats.append(padded_map(lambda b: net.encode(params, b), bev, batch))
+        masks.append(padded_map(net.feature_mask, bev, batch))
     return np.concatenate(feats), np.concatenate(masks)
 
 
