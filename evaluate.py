@@ -37,6 +37,12 @@ flags.DEFINE_integer("k", 25, "Candidates verified by the overlap head (cf).")
 flags.DEFINE_integer("exclude", 50, "Exclusion window: the newest scans a query may not match.")
 flags.DEFINE_float("radius", 10.0, "True-match radius in metres (2-D).")
 flags.DEFINE_float("threshold", 0.5, "Accept a loop closure when its score (tau) reaches this.")
+flags.DEFINE_integer(
+    "verify_turns",
+    2,
+    "Verify the query as it is (1, the paper), also turned by 180 degrees (2: reverse "
+    "revisits) or by every quarter turn (4); each candidate keeps its best overlap.",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

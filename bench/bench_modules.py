@@ -99,7 +99,8 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
     entries = net.prepare_candidate(params, cands)
     db = jax.random.normal(jax.random.key(1), (DB_SIZE, cfg.descriptor.dim))
     db = db / jnp.linalg.norm(db, axis=1, keepdims=True)
-    desc = net.describe(params, feats[:1])[0]
+    views = net.encode_turns(params, bevs[:1])  # the descriptor's turned views (1 unless turns > 1)
+    desc = net.describe(params, views)[0]
     singles = [jax.tree.map(lambda x, i=i: x[i : i + 1], entries) for i in range(k)]
 
     def loop(q):
@@ -109,9 +110,9 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
     p0 = padded[0]
     both = {
         "voxelize": timed(voxelize, p0.points, p0.mask, cfg.voxel, repeats=repeats),
-        "encode": timed(net.encode, params, bevs[:1], repeats=repeats),
+        "encode": timed(net.encode_turns, params, bevs[:1], repeats=repeats),
         "encode_dense": timed(dense.encode, params, bevs[:1], repeats=repeats),
-        "describe": timed(net.describe, params, feats[:1], repeats=repeats),
+        "describe": timed(net.describe, params, views, repeats=repeats),
         "select": timed(select, desc, db, repeats=repeats),
         "verify_vmap": timed(net.verify, params, query, entries, repeats=repeats),
         "verify_raw_vmap": timed(net.verify, params, query, cands, repeats=repeats),
@@ -126,8 +127,8 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
         )
         d["per_scan_with_insert"] = d["query_total"] + d["insert"]
     flops = {
-        "encode": gflops(net.encode, params, bevs[:1]),
-        "describe": gflops(net.describe, params, feats[:1]),
+        "encode": gflops(net.encode_turns, params, bevs[:1]),
+        "describe": gflops(net.describe, params, views),
         "verify_vmap": gflops(net.verify, params, query, entries),
         "verify_raw_vmap": gflops(net.verify, params, query, cands),
         "insert": gflops(net.prepare_candidate, params, query),

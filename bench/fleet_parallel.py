@@ -64,7 +64,8 @@ def main() -> None:
             logit_p, both
         ) + optax.sigmoid_binary_cross_entropy(logit_q, both)
         bce = jnp.sum(bce * mask_p) / jnp.maximum(jnp.sum(mask_p), 1.0)
-        desc_p, desc_q = net.apply_describe(params, feat_p), net.apply_describe(params, feat_q)
+        desc_p = net.apply_describe_bev(params, batch["bev_p"])
+        desc_q = net.apply_describe_bev(params, batch["bev_q"])
         pos = jnp.sum((desc_p - desc_q) ** 2, -1)
         neg = jnp.sum((desc_p - jnp.roll(desc_q, 1, axis=0)) ** 2, -1)
         return bce + jnp.mean(jax.nn.relu(0.5 + pos - neg))

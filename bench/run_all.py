@@ -85,6 +85,13 @@ def parse() -> argparse.Namespace:
     )
     parser.add_argument("--out", default=None, help="default: <cache>/run_all")
     parser.add_argument("--no-scan-context", dest="scan_context", action="store_false")
+    parser.add_argument(
+        "--verify-turns",
+        type=int,
+        default=2,
+        choices=(1, 2, 4),
+        help="query views the overlap head verifies (1: the paper; 2: also turned 180 deg)",
+    )
     args = parser.parse_args()
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
     args.stride = args.stride or (10 if args.quick else 1)
@@ -125,6 +132,7 @@ def run_key(args, checkpoint: str, model: str | None, sequence: str) -> dict[str
         "limit": args.limit,
         "exclude": args.exclude,
         "scan_context": args.scan_context,
+        "verify_turns": args.verify_turns,
         "model": model,
         "weights": weights_fingerprint(checkpoint),
     }
@@ -173,6 +181,7 @@ def eval_config(args, checkpoint, model, sequence: str, **changes) -> EvalConfig
         out=str(args.out / "runs"),
         plots=False,
         scan_context=args.scan_context,
+        verify_turns=args.verify_turns,
     )
     return dataclasses.replace(base, **changes)
 

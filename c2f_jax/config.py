@@ -64,12 +64,26 @@ class EncoderConfig:
 
 @dataclass(frozen=True)
 class DescriptorConfig:
-    """Attention-guided descriptor: self-attention, NetVLAD, FC, L2 normalization."""
+    """Attention-guided descriptor: self-attention, NetVLAD, FC, L2 normalization.
+
+    ``range_frequencies``: 0 (the paper) or the number of sine/cosine pairs of the cell's
+    distance from the sensor added to its feature (see :mod:`c2f_jax.descriptor`).
+    ``turns``: 1 (the paper) describes the BEV feature of the scan; 2 (or 4) pools the cells of
+    the features of the scan and of the scan turned by 180 degrees (by every quarter turn), so
+    the descriptor of a scan turned that way is the same: a reverse revisit looks like a
+    same-direction one. It costs one encoder pass per turn.
+    """
 
     mlp_hidden: int = 512
     clusters: int = 32
     dim: int = 1024
     context_gating: bool = True
+    range_frequencies: int = 0
+    turns: int = 1
+
+    def __post_init__(self):
+        if self.turns not in (1, 2, 4):
+            raise ValueError(f"DescriptorConfig.turns must be 1, 2 or 4, got {self.turns}")
 
 
 @dataclass(frozen=True)
@@ -142,7 +156,7 @@ SMALL = ModelConfig(
         ),
         out_channels=256,
     ),
-    descriptor=DescriptorConfig(mlp_hidden=256, clusters=32, dim=256),
+    descriptor=DescriptorConfig(mlp_hidden=256, clusters=32, dim=256, range_frequencies=4),
     overlap=OverlapConfig(
         attn_dim=64, mlp_hidden=64, head_hidden=64, max_cells=0, similarity_temperature=20.0
     ),

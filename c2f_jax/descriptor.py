@@ -5,9 +5,13 @@ Self-attention over the ``h*w`` cells (Q, K, V: C->C, ``softmax(QK^T / sqrt(C)) 
 global L2 normalization, an FC layer to ``D``, optional context gating, L2 normalization.
 
 Empty cells (``mask`` False) are masked out as attention keys and carry zero VLAD weight, so
-their features cannot change the descriptor. There is no positional encoding, so the
-descriptor is invariant to any permutation of the cells of a feature map (e.g. rotating the
-*feature map* by 180 degrees); the convolutional encoder before it is not rotation-equivariant.
+their features cannot change the descriptor. With ``range_frequencies = 0`` (the paper) there
+is no positional encoding, so the descriptor is invariant to any permutation of the cells of a
+feature map. ``range_frequencies = F > 0`` adds to every occupied cell a learned projection of
+``F`` sine/cosine pairs of its distance from the sensor (the grid centre): the descriptor then
+knows *how far* each structure is, which tells places apart, while staying invariant to every
+permutation that keeps distances, such as rotating the feature map by 90 or 180 degrees. The
+convolutional encoder before it is not rotation-equivariant.
 """
 
 from __future__ import annotations
@@ -50,6 +54,19 @@ def _masked_exp(logits: jax.Array, key_mask: jax.Array) -> tuple[jax.Array, jax.
     peak = jax.lax.stop_gradient(jnp.max(jnp.where(keep, logits, -1e30), axis=-1, keepdims=True))
     weights = jnp.where(keep, jnp.exp(jnp.minimum(logits - peak, 0.0)), 0.0)
     return weights, jnp.maximum(jnp.sum(weights, axis=-1, keepdims=True), 1e-30)
+
+
+def cell_ranges(h: int, w: int) -> jax.Array:
+    """``[h * w]`` distance of each cell centre from the grid centre, in half-widths (1 at an edge)."""
+    i = (jnp.arange(h) + 0.5 - h / 2) / (h / 2)
+    j = (jnp.arange(w) + 0.5 - w / 2) / (w / 2)
+    return jnp.hypot(i[:, None], j[None, :]).reshape(h * w)
+
+
+def range_features(h: int, w: int, frequencies: int) -> jax.Array:
+    """``[h * w, 2F]`` sines and cosines of ``k pi r / 2`` (``k = 1..F``) of :func:`cell_ranges`."""
+    phase = cell_ranges(h, w)[:, None] * (jnp.pi / 2) * jnp.arange(1, frequencies + 1)
+    return jnp.concatenate([jnp.sin(phase), jnp.cos(phase)], -1)
 
 
 class MLP(nn.Module):
@@ -100,9 +117,19 @@ class NetVLAD(nn.Module):
         return l2_normalize(vlad.reshape(x.shape[0], -1))
 
 
-class Descriptor(nn.Module):
-    """``[B, h, w, C]`` feature + ``[B, h, w]`` mask -> ``[B, dim]`` L2-normalized descriptor.
+def quarter_turns(turns: int) -> tuple[int, ...]:
+    """Quarter turns of ``turns`` views: 1 -> (0,), 2 -> (0, 2), 4 -> (0, 1, 2, 3).
 
+    The views of ``t`` turns are every ``T // t``-th of those of ``T >= t`` turns."""
+    if turns not in (1, 2, 4):
+        raise ValueError(f"turns must be 1, 2 or 4, got {turns}")
+    return tuple(range(0, 4, 4 // turns))
+
+
+class Descriptor(nn.Module):
+    """``[B, T, h, w, C]`` features of ``T`` views + ``[B, T, h, w]`` masks -> ``[B, dim]``.
+
+    The cells of all views form one set (self-attention and NetVLAD run over ``T*h*w`` cells).
     A scan without any occupied cell gets a constant (parameter-only) descriptor.
     """
 
@@ -111,9 +138,13 @@ class Descriptor(nn.Module):
     @nn.compact
     def __call__(self, feat: jax.Array, mask: jax.Array) -> jax.Array:
         cfg = self.config
-        b, h, w, c = feat.shape
-        m = mask.reshape(b, h * w).astype(feat.dtype)
-        f = feat.reshape(b, h * w, c) * m[..., None]
+        b, t, h, w, c = feat.shape
+        m = mask.reshape(b, t * h * w).astype(feat.dtype)
+        f = feat.reshape(b, t, h * w, c)
+        if cfg.range_frequencies:
+            position = range_features(h, w, cfg.range_frequencies).astype(f.dtype)
+            f = f + nn.Dense(c, name="range")(position)
+        f = f.reshape(b, t * h * w, c) * m[..., None]
         f = SelfAttention(cfg.mlp_hidden, name="attention")(f, m > 0)
         v = NetVLAD(cfg.clusters, name="netvlad")(f, m)
         v = nn.Dense(cfg.dim, name="fc")(v)

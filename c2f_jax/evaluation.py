@@ -51,6 +51,8 @@ class EvalConfig:
     ``stride``: every stride-th scan; default :data:`DEMO_STRIDE` for ``sim``, else 1.
     ``sequence``: default per dataset (:data:`DEFAULT_SEQUENCE`; ``folder``: the root itself).
     ``scan_context``: also run the Scan Context baseline (needs poses) for the table.
+    ``verify_turns``: views of the query the overlap head verifies (see
+    :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's).
     """
 
     dataset: str = "sim"
@@ -66,6 +68,7 @@ class EvalConfig:
     exclude: int = metrics.EXCLUDE
     radius: float = metrics.RADIUS
     threshold: float = 0.5
+    verify_turns: int = 2
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -372,6 +375,7 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
         num_ranked=depth,
         exclude=config.exclude,
         threshold=config.threshold,
+        verify_turns=config.verify_turns,
     )
     has_poses = sequence.positions_2d is not None
     baseline = ScanContextBaseline(config.exclude) if config.scan_context and has_poses else None

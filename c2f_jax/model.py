@@ -9,8 +9,11 @@ functions jitted once per instance::
     params = net.init(jax.random.key(0))
     feat = net.encode(params, bev)                      # [B, X, Y, Z] -> [B, h, w, C]
     desc = net.describe(params, feat)                   # [B, h, w, C] -> [B, D]
+    desc = net.describe_bev(params, bev)                # the same from the grid, any ``turns``
     entry = net.prepare_candidate(params, feat)         # database side, once per scan
     tau, map_q, map_c = net.verify(params, feat[0], entry)   # cands: [K, h, w, C] or Entry[K]
+    views = net.encode_turns(params, bev)               # [B, T, h, w, C]: the scan turned T ways
+    tau, turn = net.verify_turned(params, views[0], entry)   # best tau over the query's views
 
 Fast route for a database: at insertion store ``prepare_candidate(params, feat[None])`` (optionally
 ``compact.compress``-ed, e.g. bfloat16), stack the ``K`` selected entries along axis 0 and pass
@@ -29,12 +32,21 @@ import jax.numpy as jnp
 
 from c2f_jax import compact, overlap
 from c2f_jax.config import ModelConfig, get_config
-from c2f_jax.descriptor import Descriptor
+from c2f_jax.descriptor import Descriptor, quarter_turns
 from c2f_jax.encoder import Encoder, active_mask, pooled_masks
 
 Params = dict[str, Any]
 _JIT: dict[ModelConfig, dict[str, Any]] = {}
-_JITTED = ("encode", "describe", "overlap_logits", "prepare_candidate", "verify", "feature_mask")
+_JITTED = (
+    "encode",
+    "describe",
+    "describe_bev",
+    "overlap_logits",
+    "prepare_candidate",
+    "verify",
+    "verify_turned",
+    "feature_mask",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +60,9 @@ class Network:
             object.__setattr__(self, "config", get_config(self.config))
         if self.config not in _JIT:  # one compile cache per config, shared by equal instances
             _JIT[self.config] = {n: jax.jit(getattr(self, f"apply_{n}")) for n in _JITTED}
+            _JIT[self.config]["encode_turns"] = jax.jit(
+                self.apply_encode_turns, static_argnames="turns"
+            )
         for name, fn in _JIT[self.config].items():
             object.__setattr__(self, name, fn)
 
@@ -75,8 +90,9 @@ class Network:
         h, w, c = self.config.feature_shape
         key = jax.random.key(0)
         bev = jax.ShapeDtypeStruct((1, *self.config.voxel.shape), jnp.float32)
-        feat = jax.ShapeDtypeStruct((1, h, w, c), jnp.float32)
-        mask = jax.ShapeDtypeStruct((1, h, w), jnp.bool_)
+        turns = self.config.descriptor.turns
+        feat = jax.ShapeDtypeStruct((1, turns, h, w, c), jnp.float32)
+        mask = jax.ShapeDtypeStruct((1, turns, h, w), jnp.bool_)
         return {
             "encoder": jax.eval_shape(self.encoder.init, key, bev)["params"],
             "descriptor": jax.eval_shape(self.descriptor.init, key, feat, mask)["params"],
@@ -105,13 +121,40 @@ class Network:
             f"nor a feature {self.config.feature_shape} of config {self.config.name!r}"
         )
 
+    def apply_encode_turns(
+        self, params: Params, bev: jax.Array, turns: int | None = None
+    ) -> jax.Array:
+        """``[B, X, Y, Z]`` -> ``[B, T, h, w, C]``: the features of the scan turned ``T = turns``
+        ways (default: the descriptor's ``turns``; see :func:`~c2f_jax.descriptor.quarter_turns`).
+        View 0 is :meth:`apply_encode` of the scan as it is."""
+        self._check(bev, self.config.voxel.shape, "bev")
+        turns = self.config.descriptor.turns if turns is None else turns
+        turned = [jnp.rot90(bev, k, axes=(1, 2)) for k in quarter_turns(turns)]
+        feat = self.apply_encode(params, jnp.concatenate(turned))
+        return feat.reshape(len(turned), bev.shape[0], *feat.shape[1:]).swapaxes(0, 1)
+
     def apply_describe(
         self, params: Params, feat: jax.Array, mask: jax.Array | None = None
     ) -> jax.Array:
-        """``[B, h, w, C]`` (+ ``[B, h, w]`` mask; default nonzero cells) -> ``[B, D]``, L2-normalized."""
-        self._check(feat, self.config.feature_shape, "feat")
+        """Views ``[B, T, h, w, C]`` from :meth:`apply_encode_turns` (or ``[B, h, w, C]`` when the
+        config has ``turns = 1``) + masks of the same lead shape (default: nonzero cells) ->
+        ``[B, D]``, L2-normalized."""
+        turns = self.config.descriptor.turns
+        if feat.ndim == 4 and turns == 1:
+            feat, mask = feat[:, None], None if mask is None else mask[:, None]
+        if feat.ndim != 5 or feat.shape[1] != turns:
+            raise ValueError(
+                f"feat: config {self.config.name!r} describes {turns} turned views, expected "
+                f"[B, {turns}, h, w, C] (encode_turns), got {tuple(feat.shape)}"
+            )
+        b = feat.shape[0]
+        self._check(feat.reshape(b * turns, *feat.shape[2:]), self.config.feature_shape, "feat")
         mask = self.apply_feature_mask(feat) if mask is None else mask
         return self.descriptor.apply({"params": params["descriptor"]}, feat, mask)
+
+    def apply_describe_bev(self, params: Params, bev: jax.Array) -> jax.Array:
+        """``[B, X, Y, Z]`` -> ``[B, D]``: :meth:`apply_describe` of :meth:`apply_encode_turns`."""
+        return self.apply_describe(params, self.apply_encode_turns(params, bev))
 
     def apply_prepare_candidate(
         self, params: Params, feat: jax.Array, mask: jax.Array | None = None
@@ -160,6 +203,17 @@ class Network:
             cands = self.apply_prepare_candidate(params, cand_feats)
         folded, grid = overlap.fold(ov), self.config.feature_shape[:2]
         return jax.vmap(lambda c: overlap.pair_verify(ov, query, c, grid, folded))(cands)
+
+    def apply_verify_turned(self, params: Params, query_views: jax.Array, cand_feats):
+        """Best overlap over the query's turned views: ``query_views`` ``[T, h, w, C]``
+        (:meth:`apply_encode_turns` of one scan), candidates as in :meth:`apply_verify`.
+
+        Returns ``(tau [K], turn [K])``: the highest tau of each candidate over the views and
+        the index of the view that gave it. The overlap head is not rotation-equivariant, so a
+        reverse revisit scores far higher against the query turned by 180 degrees.
+        """
+        taus = jnp.stack([self.apply_verify(params, v, cand_feats)[0] for v in query_views])
+        return jnp.max(taus, axis=0), jnp.argmax(taus, axis=0)
 
     apply_encoder = apply_encode
     apply_descriptor = apply_describe

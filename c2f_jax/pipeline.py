@@ -33,7 +33,11 @@ class RecognizerConfig:
     """``k``: candidates verified in ``cf``; ``num_ranked``: descriptor candidates kept per query
     (Recall@N depth, >= ``k``); ``threshold``: accept a loop when its score >= threshold;
     ``chunk``: pairs per verification call in ``exhaustive``; ``storage``: dtype of the stored
-    overlap entries (``float32``, ``bfloat16``, ``int8``; see :mod:`c2f_jax.compact`)."""
+    overlap entries (``float32``, ``bfloat16``, ``int8``; see :mod:`c2f_jax.compact`);
+    ``verify_turns``: verify the query as it is and turned by 180 degrees (2), by every quarter
+    turn (4) or only as it is (1, the paper), keeping each candidate's best tau. The overlap
+    head is not rotation-equivariant, so a reverse revisit is only recognised against the
+    turned query; each turn costs one more encoder pass and ``k`` more pair verifications."""
 
     mode: str = "cf"
     k: int = 25
@@ -43,6 +47,7 @@ class RecognizerConfig:
     initial_capacity: int = 256
     chunk: int = 32
     storage: str = "float32"
+    verify_turns: int = 2
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -51,6 +56,8 @@ class RecognizerConfig:
             raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
         if self.initial_capacity < 1:
             raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
+        if self.verify_turns not in (1, 2, 4):
+            raise ValueError(f"verify_turns must be 1, 2 or 4, got {self.verify_turns}")
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 
@@ -159,9 +166,10 @@ def _kernels(network):
         return select_candidates(query_desc, db_desc, k, valid)
 
     @jax.jit
-    def verify_at(params, query_feat, entries, idx):
+    def verify_at(params, query_views, entries, idx):
+        """Best tau of the query's views ``[T, h, w, C]`` against database rows ``idx``."""
         rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
-        tau = network.apply_verify(params, query_feat, rows)[0]
+        tau = network.apply_verify_turned(params, query_views, rows)[0]
         return jnp.where(idx >= 0, tau, jnp.nan)
 
     @functools.partial(jax.jit, static_argnames="storage")
@@ -191,6 +199,8 @@ class PlaceRecognizer:
         self.model_config = network.config
         self._select, self._verify_at, self._prepare = _kernels(network)
         self._store = GrowingStore(max(config.initial_capacity, config.depth))
+        self._turns = max(self.model_config.descriptor.turns, config.verify_turns)
+        self._encode_turns = functools.partial(network.encode_turns, turns=self._turns)
 
     def __len__(self) -> int:
         return self._store.size
@@ -207,41 +217,47 @@ class PlaceRecognizer:
         return np.asarray(self._store.data["desc"][: len(self)])
 
     def embed(self, scan, timings: dict[str, float] | None = None):
-        """BEV feature ``[h, w, C]`` and descriptor ``[D]`` of a scan (``Scan`` or ``[N, 3+]``)."""
+        """Views ``[T, h, w, C]`` (view 0: the BEV feature of the scan as it is, then the scan
+        turned as :func:`~c2f_jax.descriptor.quarter_turns` lists, ``T`` the larger of the
+        descriptor's ``turns`` and ``verify_turns``) and descriptor ``[D]`` of a scan (``Scan``
+        or ``[N, 3+]``)."""
         timings = {} if timings is None else timings
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
         bev = _timed(timings, "voxelize", voxelize_scan, points, self.model_config.voxel, source)
-        feat = _timed(timings, "encode", self.network.encode, self.params, bev[None])
-        desc = _timed(timings, "describe", self.network.describe, self.params, feat)
-        return feat[0], desc[0]
+        views = _timed(timings, "encode", self._encode_turns, self.params, bev[None])
+        described = views[:, :: self._turns // self.model_config.descriptor.turns]
+        desc = _timed(timings, "describe", self.network.describe, self.params, described)
+        return views[0], desc[0]
 
     def add(self, scan) -> int:
         """Insert a scan; returns its database index."""
-        return self._insert(*self.embed(scan), {})
+        views, desc = self.embed(scan)
+        return self._insert(views[0], desc, {})
 
     def query(self, scan, exclude: int | None = None) -> QueryResult:
         """Search the database without inserting (``exclude`` newest scans skipped)."""
         timings: dict[str, float] = {}
-        feat, desc = self.embed(scan, timings)
+        views, desc = self.embed(scan, timings)
         exclude = self.config.exclude if exclude is None else exclude
-        return self._search(feat, desc, len(self), len(self) - exclude, timings)
+        return self._search(views, desc, len(self), len(self) - exclude, timings)
 
     def process(self, scan) -> QueryResult:
         """Online step: query the scan against ``[0, len - exclude)``, then insert it."""
         timings: dict[str, float] = {}
-        feat, desc = self.embed(scan, timings)
+        views, desc = self.embed(scan, timings)
         index = len(self)
-        result = self._search(feat, desc, index, index - self.config.exclude, timings)
-        self._insert(feat, desc, timings)
+        result = self._search(views, desc, index, index - self.config.exclude, timings)
+        self._insert(views[0], desc, timings)
         return result
 
     def _insert(self, feat, desc, timings) -> int:
         entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
         return self._store.append({"desc": desc, "entry": entry})
 
-    def _search(self, feat, desc, index: int, num_database: int, timings) -> QueryResult:
+    def _search(self, views, desc, index: int, num_database: int, timings) -> QueryResult:
         cfg = self.config
+        feat = views[:: self._turns // cfg.verify_turns]
         num_database = max(0, num_database)
         if num_database == 0:
             empty_i, empty_f = np.full(0, -1), np.full(0, np.nan)
@@ -275,8 +291,8 @@ class PlaceRecognizer:
         )
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
-        """Overlap score of the query against database rows ``idx`` (``-1`` -> ``nan``), in
-        calls of ``size`` pairs (one compiled shape)."""
+        """Overlap score of the query views ``feat`` ``[T, h, w, C]`` against database rows
+        ``idx`` (``-1`` -> ``nan``), in calls of ``size`` pairs (one compiled shape)."""
         padded = np.full(-(-len(idx) // size) * size, -1, np.int32)
         padded[: len(idx)] = idx
         entries = self._store.data["entry"]

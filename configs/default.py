@@ -4,16 +4,25 @@
 
 Stage 1 trains the encoder + overlap head on scan pairs (weighted BCE on per-cell overlap maps),
 stage 2 the descriptor head on frozen-encoder features (lazy triplet). Training worlds and
-trajectories are disjoint from the evaluation split (KITTI 00/02/05/06/07, seeds < 1000).
+trajectories are disjoint from the evaluation split (KITTI 00/02/05/06/07, seeds < 1000): three
+procedural multi-visit routes and the KITTI trajectories 01, 03, 04 and 09, each driven three
+times (``+revisit``: as recorded, back on the opposite lane, forward again) so that they hold
+same-direction and reverse revisits. Validation: a held-out procedural route and KITTI 10,
+also driven three times, in worlds of their own.
 """
 
 import ml_collections
 
 TRAIN_SOURCES = ",".join(
     ["sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002"]
+    + [f"sim:{seq}+revisit:{1020 + i}" for i, seq in enumerate(("01", "03", "04", "09"))]
+)
+# the sources the second session's encoder and overlap head were trained on (see TRAINING.md)
+SESSION2_TRAIN_SOURCES = ",".join(
+    ["sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002"]
     + [f"sim:{seq}:{1010 + i}" for i, seq in enumerate(("01", "03", "04", "09", "10"))]
 )
-VAL_SOURCES = "sim:proc1900:1900"
+VAL_SOURCES = "sim:proc1900:1900,sim:10+revisit:1910"
 
 
 def get_config() -> ml_collections.ConfigDict:

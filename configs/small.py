@@ -17,8 +17,8 @@ def get_config():
     c.model = "small"
     c.export_dir = "pretrained:small"
     c.stages = "1,2,3"
-    c.data.val = "sim:proc1900:1900,sim:proc1901:1901"
-    c.data.val_stride = 5  # 1200 scans, 300 revisit queries
+    c.data.val = "sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910"
+    c.data.val_stride = 5  # 1921 scans, 788 revisit queries
     c.augment.yaw_prob = 0.3  # the overlap head learns far faster on mostly native orientations
     s1, s2 = c.stage1, c.stage2
     s1.far_fraction = 0.5  # half the pairs share no place: forces the head to use the partner

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,8 +7,15 @@ import pytest
 from nets_helpers import random_bev, tiny_net, tiny_params
 
 from c2f_jax.config import get_config
-from c2f_jax.descriptor import NetVLAD, masked_softmax
+from c2f_jax.descriptor import NetVLAD, cell_ranges, masked_softmax
 from c2f_jax.model import Network
+
+
+def _ranged_net_and_params(seed: int = 0):
+    """The tiny network with a range encoding of 3 frequencies."""
+    cfg = get_config("tiny")
+    net = Network(cfg.replace(descriptor=dataclasses.replace(cfg.descriptor, range_frequencies=3)))
+    return net, net.init(jax.random.key(seed))
 
 
 @pytest.fixture(scope="module")
@@ -97,3 +106,64 @@ def test_masked_softmax_rows():
     assert np.all(w[:, 2] == 0)
     none = np.asarray(masked_softmax(logits, jnp.zeros(3, bool)))
     assert np.all(none == 0)
+
+
+def test_cell_ranges_symmetric():
+    r = np.asarray(cell_ranges(4, 4)).reshape(4, 4)
+    np.testing.assert_allclose(r, r[::-1], atol=1e-6)
+    np.testing.assert_allclose(r, r.T, atol=1e-6)
+    np.testing.assert_allclose(r[1, 1], np.hypot(0.25, 0.25), rtol=1e-6)
+
+
+@pytest.mark.parametrize("turns", [1, 2, 3])
+def test_range_encoding_keeps_rotation_invariance(feats, turns):
+    net, params = _ranged_net_and_params()
+    feat = feats[1]
+    rotated = np.ascontiguousarray(np.rot90(feat, turns, axes=(1, 2)))
+    np.testing.assert_allclose(
+        net.describe(params, rotated), net.describe(params, feat), rtol=1e-4, atol=1e-5
+    )
+
+
+def test_range_encoding_sees_where_cells_are(feats):
+    """Moving structure to another distance from the sensor changes the descriptor."""
+    net, params = _ranged_net_and_params()
+    feat = feats[1][:1]
+    h, w, c = feat.shape[1:]
+    perm = np.random.default_rng(1).permutation(h * w)
+    shuffled = feat.reshape(1, h * w, c)[:, perm].reshape(feat.shape)
+    gap = np.linalg.norm(net.describe(params, shuffled) - net.describe(params, feat))
+    assert gap > 1e-2
+
+
+def _turning_net(turns: int):
+    cfg = get_config("tiny")
+    desc = dataclasses.replace(cfg.descriptor, turns=turns, range_frequencies=2)
+    net = Network(cfg.replace(descriptor=desc))
+    return net, net.init(jax.random.key(1))
+
+
+@pytest.mark.parametrize("turns, invariant_to", [(2, (2,)), (4, (1, 2, 3))])
+def test_turned_views_make_the_scan_descriptor_invariant(turns, invariant_to):
+    """A reverse revisit (the scan turned by 180 degrees) gets the same descriptor when turns > 1."""
+    net, params = _turning_net(turns)
+    bev = random_bev(2, seed=4)
+    desc = np.asarray(net.describe_bev(params, bev))
+    for k in invariant_to:
+        turned = np.ascontiguousarray(np.rot90(bev, k, axes=(1, 2)))
+        np.testing.assert_allclose(net.describe_bev(params, turned), desc, rtol=1e-4, atol=1e-5)
+    views = np.asarray(net.encode_turns(params, bev))
+    assert views.shape == (2, turns, *net.config.feature_shape)
+    np.testing.assert_allclose(views[:, 0], net.encode(params, bev), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(net.describe(params, views), desc, rtol=1e-5, atol=1e-6)
+    if turns == 2:
+        quarter = np.ascontiguousarray(np.rot90(bev, 1, axes=(1, 2)))
+        assert np.min(np.linalg.norm(net.describe_bev(params, quarter) - desc, axis=-1)) > 1e-3
+
+
+def test_turned_descriptor_refuses_a_single_view(feats):
+    net, params = _turning_net(2)
+    with pytest.raises(ValueError, match=r"\[B, 2, h, w, C\]"):
+        net.describe(params, feats[1])
+    with pytest.raises(ValueError, match="turns"):
+        dataclasses.replace(get_config("tiny").descriptor, turns=3)

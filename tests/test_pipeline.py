@@ -1,11 +1,14 @@
 """PlaceRecognizer: online results equal a straightforward batch reference; growth; exclusion."""
 
+import dataclasses
 import functools
 
+import jax
 import numpy as np
 import pytest
 from toyseq import ToySequence, tiny_network
 
+from c2f_jax.model import Network
 from c2f_jax.pipeline import GrowingStore, PlaceRecognizer, RecognizerConfig
 from c2f_jax.voxelize import voxelize_scan
 
@@ -22,7 +25,14 @@ def toy():
 def online(mode: str, storage: str = "float32"):
     net, params = tiny_network()
     cfg = RecognizerConfig(
-        mode=mode, k=4, num_ranked=6, exclude=EXCLUDE, threshold=0.5, chunk=8, storage=storage
+        mode=mode,
+        k=4,
+        num_ranked=6,
+        exclude=EXCLUDE,
+        threshold=0.5,
+        chunk=8,
+        storage=storage,
+        verify_turns=1,  # the paper: the query as it is
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -141,3 +151,31 @@ def test_bad_config():
         RecognizerConfig(k=0)
     with pytest.raises(ValueError, match="storage"):
         RecognizerConfig(storage="float8")
+    with pytest.raises(ValueError, match="verify_turns"):
+        RecognizerConfig(verify_turns=3)
+
+
+@pytest.mark.parametrize("turns, verify_turns", [(2, 2), (2, 1), (1, 2)])
+def test_turned_views_in_the_pipeline(turns, verify_turns):
+    """CF scores are the best tau over the query's ``verify_turns`` views (180 deg apart); the
+    descriptor pools the model's ``turns`` views; the database keeps the plain feature."""
+    net, _ = tiny_network()
+    desc = dataclasses.replace(net.config.descriptor, turns=turns)
+    net = Network(net.config.replace(descriptor=desc))
+    params = net.init(jax.random.key(0))
+    scans = toy()[1][:24]
+    cfg = RecognizerConfig(mode="cf", k=3, num_ranked=3, exclude=4, verify_turns=verify_turns)
+    rec = PlaceRecognizer(net, params, cfg)
+    results = [rec.process(s) for s in scans]
+    bevs = np.stack([voxelize_scan(s.points, net.config.voxel) for s in scans])
+    views = np.asarray(net.encode_turns(params, bevs, 2))
+    described = views if turns == 2 else views[:, :1]
+    np.testing.assert_allclose(rec.descriptors, net.describe(params, described), atol=1e-5)
+    for r in results[-5:]:
+        got = r.candidates[:3]
+        per_view = [np.asarray(net.verify(params, v, views[got, 0])[0]) for v in views[r.index]]
+        best = np.max(per_view, axis=0) if verify_turns == 2 else per_view[0]
+        np.testing.assert_allclose(r.taus[:3], best, atol=1e-5)
+        tau, turn = net.verify_turned(params, views[r.index], views[got, 0])
+        np.testing.assert_allclose(tau, np.max(per_view, axis=0), atol=1e-6)
+        np.testing.assert_array_equal(turn, np.argmax(per_view, axis=0))

@@ -13,7 +13,7 @@ import run_all  # noqa: E402
 
 
 def _args(tmp_path: Path, **changes) -> argparse.Namespace:
-    base = dict(stride=10, limit=None, exclude=5, scan_context=True, out=tmp_path)
+    base = dict(stride=10, limit=None, exclude=5, scan_context=True, verify_turns=2, out=tmp_path)
     return argparse.Namespace(**{**base, **changes})
 
 
@@ -39,7 +39,9 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
     assert run["runtime_rows"]["Voxelization"]["calls"] == 3
 
 
-@pytest.mark.parametrize("change", [{"stride": 1}, {"exclude": 50}, {"scan_context": False}])
+@pytest.mark.parametrize(
+    "change", [{"stride": 1}, {"exclude": 50}, {"scan_context": False}, {"verify_turns": 1}]
+)
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
     old = _args(tmp_path)
     _save(old, {"key": run_all.run_key(old, "random", "tiny", "07"), "runtime": []})

@@ -13,7 +13,12 @@ from c2f_jax.datasets.kitti import KittiOdometry
 from c2f_jax.sim import SimSequence, get_lidar, procedural_route, source
 from c2f_jax.sim.lidar import hit_boxes, hit_cylinders, hit_ellipsoids
 from c2f_jax.sim.render import moving_vehicles
-from c2f_jax.sim.trajectories import Trajectory, load_kitti_trajectory, poses_from_path
+from c2f_jax.sim.trajectories import (
+    Trajectory,
+    get_trajectory,
+    load_kitti_trajectory,
+    poses_from_path,
+)
 from c2f_jax.sim.world import (
     BOX,
     PARKED,
@@ -161,6 +166,25 @@ def test_procedural_route_revisits_both_ways():
     np.testing.assert_allclose(
         rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9
     )
+
+
+@pytest.mark.parametrize("name", ["04", "proc3"])
+def test_revisit_passes_drive_back_and_again(name):
+    base = get_trajectory(name)
+    traj = get_trajectory(f"{name}+revisit")
+    n = len(base)
+    assert traj.name == f"{name}+revisit" and len(traj) == 3 * n
+    assert np.all(np.diff(traj.times) > 0)
+    np.testing.assert_array_equal(traj.poses[:n], base.poses)
+    back = np.linalg.norm(traj.xy[n : 2 * n][::-1] - base.xy, axis=1)
+    assert back.min() >= 2.5 - 1e-6 and back.max() <= 3.5 + 1e-6
+    turn = np.angle(np.exp(1j * (traj.heading[n : 2 * n][::-1] - base.heading)))
+    np.testing.assert_allclose(np.abs(turn), np.pi, atol=1e-6)
+    again = np.linalg.norm(traj.xy[2 * n :] - base.xy, axis=1)
+    assert again.max() <= 1.5 + 1e-6 and again.max() > 1.0
+    np.testing.assert_allclose(traj.heading[2 * n :], base.heading, atol=1e-9)
+    right = base.poses[:, [0, 2], 0]  # the way back keeps to the left of the recorded path
+    assert np.all(np.sum((traj.xy[n : 2 * n][::-1] - base.xy) * right, axis=1) < 0)
 
 
 def test_writer_is_atomic_resumable_and_loader_reads_it_back(tmp_path, loop):

@@ -1,5 +1,6 @@
 """End-to-end smoke run of train_and_evaluate (both stages, tiny config) and its guards."""
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -112,3 +113,29 @@ def test_nan_loss_fails_loudly(tmp_path):
             tmp_path,
             1,
         )
+
+
+def test_init_from_weights_with_another_head_config(tmp_path):
+    """A head whose config changed starts fresh when a stage retrains it; nothing else may differ."""
+    other = TINY.replace(
+        descriptor=dataclasses.replace(TINY.descriptor, range_frequencies=2),
+    )
+    saved = loop.Network(other).init(jax.random.PRNGKey(5))
+    checkpointing.export_pretrained(tmp_path / "other", other, saved, {})
+    c = tiny_config.get_config()
+    c.init_from, c.stages = str(tmp_path / "other"), "2"
+    params = loop._initial_params(c, TINY, loop.Network(TINY))
+    fresh = loop.Network(TINY).init(jax.random.PRNGKey(c.seed))
+    jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
+    jax.tree.map(np.testing.assert_array_equal, params["overlap"], saved["overlap"])
+    jax.tree.map(np.testing.assert_array_equal, params["descriptor"], fresh["descriptor"])
+    c.stages = "1,3"
+    with pytest.raises(checkpointing.CheckpointMismatchError, match="descriptor"):
+        loop._initial_params(c, TINY, loop.Network(TINY))
+    wider = TINY.replace(encoder=dataclasses.replace(TINY.encoder, out_channels=64))
+    checkpointing.export_pretrained(
+        tmp_path / "wider", wider, loop.Network(wider).init(jax.random.PRNGKey(0)), {}
+    )
+    c.init_from, c.stages = str(tmp_path / "wider"), "1,2,3"
+    with pytest.raises(checkpointing.CheckpointMismatchError, match="encoder"):
+        loop._initial_params(c, TINY, loop.Network(TINY))

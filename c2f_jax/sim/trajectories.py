@@ -21,6 +21,7 @@ KITTI_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 TRAIN_TRAJECTORIES = ("01", "03", "04", "09", "10")
 EVAL_TRAJECTORIES = ("00", "02", "05", "06", "07")
 PROCEDURAL_PREFIX = "proc"
+REVISIT_SUFFIX = "+revisit"
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,8 +57,9 @@ def _data_dir() -> Path:
 
 
 def available_trajectories() -> tuple[str, ...]:
-    """Names accepted by :func:`get_trajectory` (procedural ones: ``"proc<seed>"``)."""
-    return KITTI_SEQUENCES + (f"{PROCEDURAL_PREFIX}<seed>",)
+    """Names accepted by :func:`get_trajectory` (procedural ones: ``"proc<seed>"``; any of them
+    followed by ``"+revisit"``: see :func:`with_revisits`)."""
+    return KITTI_SEQUENCES + (f"{PROCEDURAL_PREFIX}<seed>", f"<name>{REVISIT_SUFFIX}")
 
 
 def load_kitti_trajectory(name: str) -> Trajectory:
@@ -79,6 +81,8 @@ def get_trajectory(name: str | Trajectory) -> Trajectory:
     """A KITTI sequence name, ``"proc<seed>"`` for a procedural route, or a Trajectory as is."""
     if isinstance(name, Trajectory):
         return name
+    if str(name).endswith(REVISIT_SUFFIX):
+        return with_revisits(get_trajectory(str(name)[: -len(REVISIT_SUFFIX)]))
     if str(name).startswith(PROCEDURAL_PREFIX):
         seed = str(name)[len(PROCEDURAL_PREFIX) :]
         if not seed.isdigit():
@@ -97,6 +101,40 @@ def poses_from_path(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
     poses[:, 0, 3], poses[:, 2, 3] = xy[:, 0], xy[:, 1]
     poses[:, 3, 3] = 1.0
     return poses
+
+
+def with_revisits(
+    trajectory: Trajectory,
+    back_offset: tuple[float, float] = (2.5, 3.5),
+    again_offset: float = 1.5,
+    gap_s: float = 120.0,
+) -> Trajectory:
+    """``trajectory`` driven three times: as recorded, back in reverse, and forward again.
+
+    The way back keeps ``back_offset`` metres (varying slowly within the range) to the left of
+    the recorded path, as on the opposite lane of a two-way street; the third pass wanders
+    within ``again_offset`` metres of it. Each pass starts ``gap_s`` seconds after the previous
+    one ends, so parked cars and pedestrians differ between visits. Turns a drive without loops
+    (KITTI 01, 03, 04, 10) into one with same-direction and reverse revisits everywhere; the name
+    gets ``"+revisit"``.
+    """
+    xy, heading = trajectory.xy, trajectory.heading
+    left = np.stack([-np.sin(heading), np.cos(heading)], 1)
+    n = len(trajectory)
+    u = np.arange(n) / 10.0  # a slow wave in frames (about a lane change a minute at 10 Hz)
+    lo, hi = back_offset
+    back = lo + (hi - lo) * 0.5 * (1.0 + np.sin(u / 7.0))
+    again = again_offset * np.sin(u / 11.0 + 1.0)
+    passes = [
+        trajectory.poses,
+        poses_from_path((xy + left * back[:, None])[::-1], heading[::-1] + np.pi),
+        poses_from_path(xy + left * again[:, None], heading),
+    ]
+    duration = float(trajectory.times[-1] - trajectory.times[0]) + gap_s
+    times = [trajectory.times + k * duration for k in range(3)]
+    return Trajectory(
+        f"{trajectory.name}{REVISIT_SUFFIX}", np.concatenate(passes), np.concatenate(times)
+    )
 
 
 # --- procedural routes -------------------------------------------------------------------------

@@ -61,7 +61,7 @@ def padded_map(fn, items: np.ndarray, chunk: int) -> np.ndarray:
 
 
 def descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 64) -> np.ndarray:
-    """Descriptors ``[N, D]`` of cached features ``[N, h, w, C]`` (any float dtype)."""
+    """Descriptors ``[N, D]`` of cached views ``[N, T, h, w, C]`` (any float dtype)."""
     return padded_map(lambda f: net.describe(params, f.astype(np.float32)), feats, chunk)
 
 
@@ -70,7 +70,7 @@ def bev_descriptors(net: Network, params: dict, scans: ScanSet, chunk: int = 32)
     out = []
     for start in range(0, len(scans), chunk):
         bev = scans.bev(np.arange(start, min(start + chunk, len(scans))))
-        out.append(padded_map(lambda b: net.describe(params, net.encode(params, b)), bev, chunk))
+        out.append(padded_map(lambda b: net.describe_bev(params, b), bev, chunk))
     return np.concatenate(out)
 
 

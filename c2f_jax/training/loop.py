@@ -307,15 +307,17 @@ def _feature_cache(
     seed: int,
     chunk: int = 8,
 ) -> np.ndarray:
-    """Frozen-encoder features ``[V, N, h, w, C]`` float16 of ``scans`` (view 0 plain, others augmented)."""
+    """Frozen-encoder features ``[V, N, T, h, w, C]`` float16 of ``scans`` (view 0 plain, others
+    augmented; ``T`` turns of each, see :meth:`Network.encode_turns`)."""
     h, w, ch = net.config.feature_shape
+    turns = net.config.descriptor.turns
     meta_path = path.with_suffix(".json")
     digest = float(sum(float(np.sum(np.abs(x))) for x in jax.tree.leaves(params["encoder"])))
-    meta = {"n": len(scans), "views": views, "encoder_l1": digest}
+    meta = {"n": len(scans), "views": views, "turns": turns, "encoder_l1": digest}
     if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == meta:
         return np.load(path, mmap_mode="r")
     out = np.lib.format.open_memmap(
-        path.with_suffix(".tmp.npy"), "w+", np.float16, (views, len(scans), h, w, ch)
+        path.with_suffix(".tmp.npy"), "w+", np.float16, (views, len(scans), turns, h, w, ch)
     )
     for v in range(views):
         rng = step_rng(seed, 3, v)
@@ -328,7 +330,7 @@ def _feature_cache(
             bev = scans.bev(np.arange(s, min(s + chunk, len(scans))))
             if v:
                 bev = np.stack([random_view(b, voxel, rng, aug)[0] for b in bev])
-            feat = evaluate.padded_map(lambda b: net.encode(params, b), bev, chunk)
+            feat = evaluate.padded_map(lambda b: net.encode_turns(params, b), bev, chunk)
             out[v, s : s + len(bev)] = feat.astype(np.float16)
     out.flush()
     del out
@@ -476,15 +478,33 @@ def run_stage2(
     return best, summary
 
 
+# the heads a stage trains from scratch when ``init_from`` weights have another config for them
+_HEAD_STAGES = {"descriptor": {2}, "overlap": {1, 3}}
+
+
 def _initial_params(config, model: ModelConfig, net: Network) -> dict:
-    if config.init_from:
-        loaded_model, params = ckpt_lib.load_pretrained(config.init_from)
-        if loaded_model != model:
+    """Fresh parameters, or ``init_from``'s; a head whose config changed starts fresh.
+
+    That head must be trained by one of the configured stages; any other difference (name
+    aside) is a :class:`CheckpointMismatchError`.
+    """
+    fresh = net.init(jax.random.PRNGKey(config.seed))
+    if not config.init_from:
+        return fresh
+    loaded_model, params = ckpt_lib.load_pretrained(config.init_from)
+    stages = {int(s) for s in str(config.stages).split(",") if s.strip()}
+    params = dict(params)
+    for field in ("voxel", "encoder", "descriptor", "overlap"):
+        if getattr(loaded_model, field) == getattr(model, field):
+            continue
+        if not _HEAD_STAGES.get(field, set()) & stages:
             raise ckpt_lib.CheckpointMismatchError(
-                f"{config.init_from}: weights are for model {loaded_model.name!r}, config asks for {model.name!r}"
+                f"{config.init_from}: weights are for model {loaded_model.name!r} with another "
+                f"{field} config than {model.name!r} asks for, and stages {sorted(stages)} do not "
+                "retrain it"
             )
-        return params
-    return net.init(jax.random.PRNGKey(config.seed))
+        params[field] = fresh[field]
+    return params
 
 
 def export_best(

@@ -134,7 +134,7 @@ def make_stage1_step(
 
 
 def triplet_loss(net: Network, params: dict, feats: jax.Array, num_pos: int, **kwargs) -> jax.Array:
-    """Lazy triplet on cached features ``[B, 1 + P + N, h, w, C]`` (query, positives, negatives)."""
+    """Lazy triplet on cached views ``[B, 1 + P + N, T, h, w, C]`` (query, positives, negatives)."""
     b, m = feats.shape[:2]
     desc = net.apply_describe(params, feats.reshape(b * m, *feats.shape[2:]).astype(jnp.float32))
     desc = desc.reshape(b, m, -1)
@@ -153,7 +153,7 @@ def end_to_end_triplet_loss(
 
     def embed(p, grids):
         flat = grids.reshape(-1, *grids.shape[2:])
-        return net.apply_describe(p, net.apply_encode(p, flat)).reshape(b, grids.shape[1], -1)
+        return net.apply_describe_bev(p, flat).reshape(b, grids.shape[1], -1)
 
     anchors = embed(params, bev[:, : 1 + num_pos])
     neg_params = (
@@ -171,7 +171,7 @@ def in_batch_triplet_loss(
     grids = batch["grids"]
     b, m = grids.shape[:2]
     flat = grids.reshape(b * m, *grids.shape[2:])
-    feat = net.apply_encode(params, flat) if from_bev else flat.astype(jnp.float32)
+    feat = net.apply_encode_turns(params, flat) if from_bev else flat.astype(jnp.float32)
     desc = net.apply_describe(params, feat).reshape(b, m, -1)
     return in_batch_lazy_triplet(desc, batch["negative"], num_neg, **kwargs)
 

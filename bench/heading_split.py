@@ -1,0 +1,107 @@
+"""Recall@1 split by revisit direction on held-out training-style sources (not the evaluation split).
+
+For each revisit query (a scan within 10 m of one more than 50 frames earlier) of each source,
+the nearest earlier scan tells whether the revisit is *same-direction* or *reverse* (headings
+more than 90 degrees apart). Reported per source and direction:
+
+* ``AD``: the nearest descriptor is within 10 m (descriptor only);
+* ``top-K``: one of the ``K`` nearest descriptors is (the ceiling of coarse-to-fine);
+* ``CF``: the candidate with the highest overlap score tau is (the query as it is);
+* ``CF-turned``: the same with each candidate's best tau over the query and the query turned by
+  180 degrees (``RecognizerConfig.verify_turns = 2``, the default of the pipeline).
+
+    python bench/heading_split.py --checkpoint small
+    python bench/heading_split.py --checkpoint DIR --sources sim:proc1900:1900,sim:10+revisit:1910
+
+Scans come from the bit-packed training cache (built on first use), every ``--stride``-th.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from c2f_jax import metrics
+from c2f_jax.model import Network
+from c2f_jax.training.cache import load_scan_set, parse_sources
+from c2f_jax.training.checkpointing import load_pretrained
+from c2f_jax.training.evaluate import padded_map
+
+METHODS = ("AD", "top-K", "CF", "CF-turned")
+
+
+def split_by_heading(net, params, scans, k: int = 25, exclude_frames: int = 50) -> dict:
+    """``{source: {method: {"same": [hits], "reverse": [hits]}}}`` over the revisit queries."""
+    turns = max(2, net.config.descriptor.turns)
+    views = padded_map(
+        lambda i: net.encode_turns(params, scans.bev(i), turns).astype(np.float16),
+        np.arange(len(scans)),
+        8,
+    )
+    step = turns // net.config.descriptor.turns
+    desc = padded_map(lambda v: net.describe(params, v[:, ::step].astype(np.float32)), views, 64)
+    out = {}
+    for s in np.unique(scans.seq):
+        idx = np.flatnonzero(scans.seq == s)
+        pos, d, v = scans.positions[idx], desc[idx], views[idx]
+        forward = scans.poses[idx][:, [0, 2], 0]
+        heading = np.arctan2(forward[:, 1], forward[:, 0])
+        stride = max(1, int(np.median(np.diff(scans.frames[idx]))))
+        ex = max(1, exclude_frames // stride)
+        hits = {m: {"same": [], "reverse": []} for m in METHODS}
+        for q in np.flatnonzero(metrics.revisits(pos, exclude=ex, radius=metrics.RADIUS)):
+            near = np.linalg.norm(pos[: q - ex] - pos[q], axis=1)
+            turn = abs(np.angle(np.exp(1j * (heading[q] - heading[np.argmin(near)]))))
+            kind = "reverse" if turn > np.pi / 2 else "same"
+            top = np.argsort(np.sum((d[: q - ex] - d[q]) ** 2, axis=1))[:k]
+            ok = near[top] < metrics.RADIUS
+            cands = v[top, 0].astype(np.float32)
+            taus = [
+                np.asarray(net.verify(params, view, cands)[0])
+                for view in v[q, :: turns // 2].astype(np.float32)
+            ]
+            hits["AD"][kind].append(ok[0])
+            hits["top-K"][kind].append(ok.any())
+            hits["CF"][kind].append(ok[np.argmax(taus[0])])
+            hits["CF-turned"][kind].append(ok[np.argmax(np.maximum(*taus))])
+        out[scans.names[s]] = hits
+    return out
+
+
+def format_table(result: dict) -> str:
+    lines = [
+        "| source | direction | queries | " + " | ".join(METHODS) + " |",
+        "|---|---|---|" + "---|" * len(METHODS),
+    ]
+    for source, hits in result.items():
+        for kind in ("same", "reverse"):
+            n = len(hits["AD"][kind])
+            cells = [f"{100 * np.mean(hits[m][kind]):.1f}" if n else "-" for m in METHODS]
+            lines.append(f"| {source} | {kind} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--checkpoint", default="small", help="shipped name or weights folder")
+    parser.add_argument(
+        "--sources",
+        default="sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910",
+        help="comma-separated source specs (held-out worlds; default: the small validation set)",
+    )
+    parser.add_argument("--stride", type=int, default=5)
+    parser.add_argument("--k", type=int, default=25)
+    parser.add_argument("--sensor", default="hdl64")
+    args = parser.parse_args()
+    config, params = load_pretrained(args.checkpoint)
+    net = Network(config)
+    scans = load_scan_set(parse_sources(args.sources), config.voxel, args.sensor, args.stride)
+    print(f"weights: {args.checkpoint}; sources: {args.sources}; every {args.stride}th scan")
+    print(format_table(split_by_heading(net, params, scans, args.k)))
+
+
+if __name__ == "__main__":
+    main()
