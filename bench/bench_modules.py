@@ -101,6 +101,7 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
     db = db / jnp.linalg.norm(db, axis=1, keepdims=True)
     views = net.encode_turns(params, bevs[:1])  # the descriptor's turned views (1 unless turns > 1)
     desc = net.describe(params, views)[0]
+    turned = net.encode_turns(params, bevs[:1], 2)[0]  # the query as it is and turned 180 deg
     singles = [jax.tree.map(lambda x, i=i: x[i : i + 1], entries) for i in range(k)]
 
     def loop(q):
@@ -118,6 +119,8 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
         "verify_raw_vmap": timed(net.verify, params, query, cands, repeats=repeats),
         "verify_loop": timed(loop, query, repeats=max(1, repeats // 2)),
         "insert": timed(net.prepare_candidate, params, query, repeats=repeats),
+        "encode_turned": timed(net.encode_turns, params, bevs[:1], 2, repeats=repeats),
+        "verify_turned_vmap": timed(net.verify_turned, params, turned, entries, repeats=repeats),
     }
     ms = {key: wall for key, (wall, _) in both.items()}
     cpu_ms = {key: cpu for key, (_, cpu) in both.items()}
@@ -126,6 +129,9 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
             d["voxelize"] + d["encode"] + d["describe"] + d["select"] + d["verify_vmap"]
         )
         d["per_scan_with_insert"] = d["query_total"] + d["insert"]
+        d["query_total_turned"] = (  # RecognizerConfig.verify_turns = 2 (the pipeline default)
+            d["voxelize"] + d["encode_turned"] + d["describe"] + d["select"]
+        ) + d["verify_turned_vmap"]
     flops = {
         "encode": gflops(net.encode_turns, params, bevs[:1]),
         "describe": gflops(net.describe, params, views),
@@ -193,6 +199,9 @@ def markdown(results: list[dict]) -> str:
         ("verify K (vmap, raw features)", "verify_raw_vmap"),
         ("verify K (Python loop of K calls)", "verify_loop"),
         ("**whole query**", "query_total"),
+        ("encode, query and query turned 180 deg", "encode_turned"),
+        ("verify K, both query views (verify_turns=2)", "verify_turned_vmap"),
+        ("**whole query, verify_turns=2 (pipeline default)**", "query_total_turned"),
         ("insert (prepare entry, once per scan)", "insert"),
         ("per scan incl. insert", "per_scan_with_insert"),
     ]

@@ -1,12 +1,13 @@
-"""The shipped ``small`` model: the recipe that produced c2f_jax/pretrained/small/.
+"""The shipped ``small`` model's recipe (c2f_jax/pretrained/small/).
 
     python train.py --config=configs/small.py --workdir=.cache/runs/small
 
-Stage 1 (encoder + overlap head, similarity attention), stage 2 (descriptor on frozen
-features), stage 3 (overlap head re-fitted on the final encoder): about 23 min on this 2-core
-CPU. Each stage exports its best weights to c2f_jax/pretrained/small/ when it ends (the shipped
-ones were made in two runs, stages 1-2 then 3, which this one command repeats); see
-c2f_jax/pretrained/small/TRAINING.md for the curves.
+Stage 1 (encoder + overlap head, similarity attention), stage 2 (range-encoded descriptor on
+frozen features), stage 3 (overlap head re-fitted on the final encoder), on the procedural
+routes and the three-pass ``+revisit`` KITTI drives. Each stage exports its best weights to
+c2f_jax/pretrained/small/ when it ends. The shipped weights are this recipe's stage 2 run on
+the second session's encoder and head (``--config.stages=2 --config.init_from=...``); see
+c2f_jax/pretrained/small/TRAINING.md for the commands, wall times and curves.
 """
 
 from configs import default
@@ -25,9 +26,9 @@ def get_config():
     s1.steps, s1.batch_size, s1.warmup = 1200, 4, 50
     s1.val_pairs, s1.eval_every, s1.ckpt_every = 48, 100, 50
     s1.time_budget_min = 30.0
-    s2.steps, s2.batch_size, s2.warmup, s2.lr = 1000, 4, 50, 1e-3
+    s2.steps, s2.batch_size, s2.warmup, s2.lr = 3000, 4, 50, 1e-3
     s2.scan_stride = 2
     s2.reduce_negatives = "sum"  # the lazy (max) form stalls at loss = margin from this init
     s2.eval_every, s2.ckpt_every, s2.mine_every, s2.mine_after = 100, 50, 50, 50
-    s2.time_budget_min = 14.0
+    s2.time_budget_min = 26.0
     return c
