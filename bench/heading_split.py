@@ -8,7 +8,9 @@ more than 90 degrees apart). Reported per source and direction:
 * ``top-K``: one of the ``K`` nearest descriptors is (the ceiling of coarse-to-fine);
 * ``CF``: the candidate with the highest overlap score tau is (the query as it is);
 * ``CF-turned``: the same with each candidate's best tau over the query and the query turned by
-  180 degrees (``RecognizerConfig.verify_turns = 2``, the default of the pipeline).
+  180 degrees (``RecognizerConfig.verify_turns = 2``, the default of the pipeline);
+* ``CF-turned+w``: for each ``--fusion-weights`` w, ranked by ``tau + w * (1 - d^2 / 2)`` (d: the
+  descriptor distance), pooled over sources and directions (an offline check, not a pipeline mode).
 
     python bench/heading_split.py --checkpoint small
     python bench/heading_split.py --checkpoint DIR --sources sim:proc1900:1900,sim:10+revisit:1910
@@ -31,8 +33,11 @@ from c2f_jax.training.evaluate import padded_map
 METHODS = ("AD", "top-K", "CF", "CF-turned")
 
 
-def split_by_heading(net, params, scans, k: int = 25, exclude_frames: int = 50) -> dict:
-    """``{source: {method: {"same": [hits], "reverse": [hits]}}}`` over the revisit queries."""
+def split_by_heading(
+    net, params, scans, k: int = 25, exclude_frames: int = 50, fusion: tuple[float, ...] = ()
+) -> dict:
+    """``{source: {method: {"same": [hits], "reverse": [hits]}}}`` over the revisit queries
+    (methods: :data:`METHODS` and ``CF-turned+w`` for each weight ``w`` of ``fusion``)."""
     turns = max(2, net.config.descriptor.turns)
     views = padded_map(
         lambda i: net.encode_turns(params, scans.bev(i), turns).astype(np.float16),
@@ -49,12 +54,13 @@ def split_by_heading(net, params, scans, k: int = 25, exclude_frames: int = 50) 
         heading = np.arctan2(forward[:, 1], forward[:, 0])
         stride = max(1, int(np.median(np.diff(scans.frames[idx]))))
         ex = max(1, exclude_frames // stride)
-        hits = {m: {"same": [], "reverse": []} for m in METHODS}
+        hits = {m: {"same": [], "reverse": []} for m in METHODS + fused_names(fusion)}
         for q in np.flatnonzero(metrics.revisits(pos, exclude=ex, radius=metrics.RADIUS)):
             near = np.linalg.norm(pos[: q - ex] - pos[q], axis=1)
             turn = abs(np.angle(np.exp(1j * (heading[q] - heading[np.argmin(near)]))))
             kind = "reverse" if turn > np.pi / 2 else "same"
-            top = np.argsort(np.sum((d[: q - ex] - d[q]) ** 2, axis=1))[:k]
+            dist = np.sum((d[: q - ex] - d[q]) ** 2, axis=1)
+            top = np.argsort(dist)[:k]
             ok = near[top] < metrics.RADIUS
             cands = v[top, 0].astype(np.float32)
             taus = [
@@ -65,8 +71,24 @@ def split_by_heading(net, params, scans, k: int = 25, exclude_frames: int = 50) 
             hits["top-K"][kind].append(ok.any())
             hits["CF"][kind].append(ok[np.argmax(taus[0])])
             hits["CF-turned"][kind].append(ok[np.argmax(np.maximum(*taus))])
+            for w, name in zip(fusion, fused_names(fusion)):
+                score = np.maximum(*taus) + w * (1.0 - dist[top] / 2.0)
+                hits[name][kind].append(ok[np.argmax(score)])
         out[scans.names[s]] = hits
     return out
+
+
+def fused_names(fusion: tuple[float, ...]) -> tuple[str, ...]:
+    return tuple(f"CF-turned+{w:g}" for w in fusion)
+
+
+def pooled(result: dict) -> dict[str, float]:
+    """Recall@1 in % of every method over all sources and directions."""
+    methods = next(iter(result.values())).keys()
+    return {
+        m: 100 * float(np.mean([h for r in result.values() for k in r[m].values() for h in k]))
+        for m in methods
+    }
 
 
 def format_table(result: dict) -> str:
@@ -95,12 +117,17 @@ def main() -> None:
     parser.add_argument("--stride", type=int, default=5)
     parser.add_argument("--k", type=int, default=25)
     parser.add_argument("--sensor", default="hdl64")
+    parser.add_argument(
+        "--fusion-weights", type=float, nargs="*", default=[], help="also rank by tau + w * sim"
+    )
     args = parser.parse_args()
     config, params = load_pretrained(args.checkpoint)
     net = Network(config)
     scans = load_scan_set(parse_sources(args.sources), config.voxel, args.sensor, args.stride)
     print(f"weights: {args.checkpoint}; sources: {args.sources}; every {args.stride}th scan")
-    print(format_table(split_by_heading(net, params, scans, args.k)))
+    result = split_by_heading(net, params, scans, args.k, fusion=tuple(args.fusion_weights))
+    print(format_table(result))
+    print("pooled Recall@1 (%): " + ", ".join(f"{m} {v:.1f}" for m, v in pooled(result).items()))
 
 
 if __name__ == "__main__":
