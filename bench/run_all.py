@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from c2f_jax import metrics
+from c2f_jax.config import TURNS
 from c2f_jax.evaluation import EvalConfig, evaluate
 from c2f_jax.paths import cache_dir
 from c2f_jax.report import jsonable
@@ -89,7 +90,7 @@ def parse() -> argparse.Namespace:
         "--verify-turns",
         type=int,
         default=2,
-        choices=(1, 2, 4),
+        choices=TURNS,
         help="query views the overlap head verifies (1: the paper; 2: also turned 180 deg)",
     )
     args = parser.parse_args()

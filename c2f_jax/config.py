@@ -62,6 +62,9 @@ class EncoderConfig:
                 )
 
 
+TURNS = (1, 2, 4)  # views of a scan: as it is, + turned 180 degrees, + every quarter turn
+
+
 @dataclass(frozen=True)
 class DescriptorConfig:
     """Attention-guided descriptor: self-attention, NetVLAD, FC, L2 normalization.
@@ -82,8 +85,8 @@ class DescriptorConfig:
     turns: int = 1
 
     def __post_init__(self):
-        if self.turns not in (1, 2, 4):
-            raise ValueError(f"DescriptorConfig.turns must be 1, 2 or 4, got {self.turns}")
+        if self.turns not in TURNS:
+            raise ValueError(f"DescriptorConfig.turns must be one of {TURNS}, got {self.turns}")
 
 
 @dataclass(frozen=True)

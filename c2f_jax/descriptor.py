@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from c2f_jax.config import DescriptorConfig
+from c2f_jax.config import TURNS, DescriptorConfig
 
 
 def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
@@ -121,8 +121,8 @@ def quarter_turns(turns: int) -> tuple[int, ...]:
     """Quarter turns of ``turns`` views: 1 -> (0,), 2 -> (0, 2), 4 -> (0, 1, 2, 3).
 
     The views of ``t`` turns are every ``T // t``-th of those of ``T >= t`` turns."""
-    if turns not in (1, 2, 4):
-        raise ValueError(f"turns must be 1, 2 or 4, got {turns}")
+    if turns not in TURNS:
+        raise ValueError(f"turns must be one of {TURNS}, got {turns}")
     return tuple(range(0, 4, 4 // turns))
 
 

@@ -37,16 +37,18 @@ from c2f_jax.encoder import Encoder, active_mask, pooled_masks
 
 Params = dict[str, Any]
 _JIT: dict[ModelConfig, dict[str, Any]] = {}
-_JITTED = (
-    "encode",
-    "describe",
-    "describe_bev",
-    "overlap_logits",
-    "prepare_candidate",
-    "verify",
-    "verify_turned",
-    "feature_mask",
-)
+# jitted methods and their static arguments
+_JITTED: dict[str, tuple[str, ...]] = {
+    "encode": (),
+    "encode_turns": ("turns",),
+    "describe": (),
+    "describe_bev": (),
+    "overlap_logits": (),
+    "prepare_candidate": (),
+    "verify": (),
+    "verify_turned": (),
+    "feature_mask": (),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,10 +61,10 @@ class Network:
         if isinstance(self.config, str):
             object.__setattr__(self, "config", get_config(self.config))
         if self.config not in _JIT:  # one compile cache per config, shared by equal instances
-            _JIT[self.config] = {n: jax.jit(getattr(self, f"apply_{n}")) for n in _JITTED}
-            _JIT[self.config]["encode_turns"] = jax.jit(
-                self.apply_encode_turns, static_argnames="turns"
-            )
+            _JIT[self.config] = {
+                n: jax.jit(getattr(self, f"apply_{n}"), static_argnames=static)
+                for n, static in _JITTED.items()
+            }
         for name, fn in _JIT[self.config].items():
             object.__setattr__(self, name, fn)
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from c2f_jax.compact import FORMATS as STORAGE_FORMATS
 from c2f_jax.compact import compress
+from c2f_jax.config import TURNS
 from c2f_jax.voxelize import voxelize_scan
 
 MODES = ("ad", "cf", "exhaustive")
@@ -56,8 +57,8 @@ class RecognizerConfig:
             raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
         if self.initial_capacity < 1:
             raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
-        if self.verify_turns not in (1, 2, 4):
-            raise ValueError(f"verify_turns must be 1, 2 or 4, got {self.verify_turns}")
+        if self.verify_turns not in TURNS:
+            raise ValueError(f"verify_turns must be one of {TURNS}, got {self.verify_turns}")
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 

@@ -482,18 +482,22 @@ def run_stage2(
 _HEAD_STAGES = {"descriptor": {2}, "overlap": {1, 3}}
 
 
+def configured_stages(config) -> set[int]:
+    """The stages ``config.stages`` names (``"1,2,3"`` -> ``{1, 2, 3}``)."""
+    return {int(s) for s in str(config.stages).split(",") if s.strip()}
+
+
 def _initial_params(config, model: ModelConfig, net: Network) -> dict:
     """Fresh parameters, or ``init_from``'s; a head whose config changed starts fresh.
 
     That head must be trained by one of the configured stages; any other difference (name
     aside) is a :class:`CheckpointMismatchError`.
     """
-    fresh = net.init(jax.random.PRNGKey(config.seed))
     if not config.init_from:
-        return fresh
+        return net.init(jax.random.PRNGKey(config.seed))
     loaded_model, params = ckpt_lib.load_pretrained(config.init_from)
-    stages = {int(s) for s in str(config.stages).split(",") if s.strip()}
-    params = dict(params)
+    stages = configured_stages(config)
+    params, fresh = dict(params), None
     for field in ("voxel", "encoder", "descriptor", "overlap"):
         if getattr(loaded_model, field) == getattr(model, field):
             continue
@@ -503,6 +507,7 @@ def _initial_params(config, model: ModelConfig, net: Network) -> dict:
                 f"{field} config than {model.name!r} asks for, and stages {sorted(stages)} do not "
                 "retrain it"
             )
+        fresh = net.init(jax.random.PRNGKey(config.seed)) if fresh is None else fresh
         params[field] = fresh[field]
     return params
 
@@ -562,7 +567,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     train, val = _load_sets(config, model)
     log = MetricsLog(workdir / "metrics.jsonl")
     params = _initial_params(config, model, net)
-    stages = {int(s) for s in str(config.stages).split(",") if s.strip()}
+    stages = configured_stages(config)
     results: dict[str, Any] = {"train_scans": len(train), "val_scans": len(val)}
     try:
         for stage in (1, 2, 3):
