@@ -39,9 +39,17 @@ flags.DEFINE_float("radius", 10.0, "True-match radius in metres (2-D).")
 flags.DEFINE_float("threshold", 0.5, "Accept a loop closure when its score (tau) reaches this.")
 flags.DEFINE_integer(
     "verify_turns",
-    2,
+    None,
     "Verify the query as it is (1, the paper), also turned by 180 degrees (2: reverse "
-    "revisits) or by every quarter turn (4); each candidate keeps its best overlap.",
+    "revisits) or by every quarter turn (4: crossings too); each candidate keeps its best "
+    "overlap. Default: RecognizerConfig's (4).",
+)
+flags.DEFINE_integer(
+    "describe_turns",
+    None,
+    "Describe each scan as it is (1, the paper), or by the normalized sum of its descriptors "
+    "as it is and turned by 180 degrees (2) or by every quarter turn (4). Default: "
+    "RecognizerConfig's (1).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
@@ -57,7 +65,8 @@ def main(argv):
     from c2f_jax.report import summary_table
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
-    config = EvalConfig(**{name: getattr(_F, name) for name in fields if name in _F})
+    given = {name: getattr(_F, name) for name in fields if name in _F}
+    config = EvalConfig(**{k: v for k, v in given.items() if v is not None})
     try:
         folder, result = evaluate(config)
     except (ValueError, FileNotFoundError, ImportError) as err:

@@ -23,10 +23,13 @@ import numpy as np
 from c2f_jax import compact
 from c2f_jax.config import get_config
 from c2f_jax.model import Network
+from c2f_jax.pipeline import RecognizerConfig
 from c2f_jax.retrieval import select_candidates
 from c2f_jax.voxelize import pad_points, voxelize
 
 DB_SIZE = 4541  # KITTI 00
+DEFAULTS = RecognizerConfig()  # the pipeline's verify_turns / describe_turns
+VIEWS = max(DEFAULTS.verify_turns, DEFAULTS.describe_turns)
 
 
 def synthetic_scan(rng: np.random.Generator, beams: int = 64, azimuths: int = 1800) -> np.ndarray:
@@ -101,7 +104,12 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
     db = db / jnp.linalg.norm(db, axis=1, keepdims=True)
     views = net.encode_turns(params, bevs[:1])  # the descriptor's turned views (1 unless turns > 1)
     desc = net.describe(params, views)[0]
-    turned = net.encode_turns(params, bevs[:1], 2)[0]  # the query as it is and turned 180 deg
+    turned = net.encode_turns(params, bevs[:1], VIEWS)  # the pipeline's views of the query
+    verified = turned[0, :: VIEWS // DEFAULTS.verify_turns]
+    if cfg.descriptor.turns == 1:
+        describe_turned = (net.describe_turned, params, turned, DEFAULTS.describe_turns)
+    else:
+        describe_turned = (net.describe, params, views)
     singles = [jax.tree.map(lambda x, i=i: x[i : i + 1], entries) for i in range(k)]
 
     def loop(q):
@@ -119,8 +127,9 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
         "verify_raw_vmap": timed(net.verify, params, query, cands, repeats=repeats),
         "verify_loop": timed(loop, query, repeats=max(1, repeats // 2)),
         "insert": timed(net.prepare_candidate, params, query, repeats=repeats),
-        "encode_turned": timed(net.encode_turns, params, bevs[:1], 2, repeats=repeats),
-        "verify_turned_vmap": timed(net.verify_turned, params, turned, entries, repeats=repeats),
+        "encode_turned": timed(net.encode_turns, params, bevs[:1], VIEWS, repeats=repeats),
+        "describe_turned": timed(*describe_turned, repeats=repeats),
+        "verify_turned_vmap": timed(net.verify_turned, params, verified, entries, repeats=repeats),
     }
     ms = {key: wall for key, (wall, _) in both.items()}
     cpu_ms = {key: cpu for key, (_, cpu) in both.items()}
@@ -129,8 +138,8 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
             d["voxelize"] + d["encode"] + d["describe"] + d["select"] + d["verify_vmap"]
         )
         d["per_scan_with_insert"] = d["query_total"] + d["insert"]
-        d["query_total_turned"] = (  # RecognizerConfig.verify_turns = 2 (the pipeline default)
-            d["voxelize"] + d["encode_turned"] + d["describe"] + d["select"]
+        d["query_total_turned"] = (  # the pipeline defaults
+            d["voxelize"] + d["encode_turned"] + d["describe_turned"] + d["select"]
         ) + d["verify_turned_vmap"]
     flops = {
         "encode": gflops(net.encode_turns, params, bevs[:1]),
@@ -199,9 +208,14 @@ def markdown(results: list[dict]) -> str:
         ("verify K (vmap, raw features)", "verify_raw_vmap"),
         ("verify K (Python loop of K calls)", "verify_loop"),
         ("**whole query**", "query_total"),
-        ("encode, query and query turned 180 deg", "encode_turned"),
-        ("verify K, both query views (verify_turns=2)", "verify_turned_vmap"),
-        ("**whole query, verify_turns=2 (pipeline default)**", "query_total_turned"),
+        (f"encode, {VIEWS} views of the query (quarter_turns)", "encode_turned"),
+        (f"describe, summed over describe_turns={DEFAULTS.describe_turns}", "describe_turned"),
+        (f"verify K, verify_turns={DEFAULTS.verify_turns} query views", "verify_turned_vmap"),
+        (
+            f"**whole query, pipeline defaults (verify_turns={DEFAULTS.verify_turns}, "
+            f"describe_turns={DEFAULTS.describe_turns})**",
+            "query_total_turned",
+        ),
         ("insert (prepare entry, once per scan)", "insert"),
         ("per scan incl. insert", "per_scan_with_insert"),
     ]

@@ -34,18 +34,32 @@ METHODS = ("AD", "top-K", "CF", "CF-turned")
 
 
 def split_by_heading(
-    net, params, scans, k: int = 25, exclude_frames: int = 50, fusion: tuple[float, ...] = ()
+    net,
+    params,
+    scans,
+    k: int = 25,
+    exclude_frames: int = 50,
+    fusion: tuple[float, ...] = (),
+    describe_turns: int = 2,
 ) -> dict:
     """``{source: {method: {"same": [hits], "reverse": [hits]}}}`` over the revisit queries
-    (methods: :data:`METHODS` and ``CF-turned+w`` for each weight ``w`` of ``fusion``)."""
-    turns = max(2, net.config.descriptor.turns)
+    (methods: :data:`METHODS` and ``CF-turned+w`` for each weight ``w`` of ``fusion``).
+    Descriptors as the pipeline makes them with ``RecognizerConfig.describe_turns``."""
+    pooled_turns = net.config.descriptor.turns
+    if pooled_turns > 1:
+        describe_turns = 1
+    turns = max(2, pooled_turns, describe_turns)
     views = padded_map(
         lambda i: net.encode_turns(params, scans.bev(i), turns).astype(np.float16),
         np.arange(len(scans)),
         8,
     )
-    step = turns // net.config.descriptor.turns
-    desc = padded_map(lambda v: net.describe(params, v[:, ::step].astype(np.float32)), views, 64)
+    if pooled_turns > 1:
+        step = turns // pooled_turns
+        describe = lambda v: net.describe(params, v[:, ::step])  # noqa: E731
+    else:
+        describe = lambda v: net.describe_turned(params, v, describe_turns)  # noqa: E731
+    desc = padded_map(lambda v: describe(v.astype(np.float32)), views, 64)
     out = {}
     for s in np.unique(scans.seq):
         idx = np.flatnonzero(scans.seq == s)
@@ -118,14 +132,27 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=25)
     parser.add_argument("--sensor", default="hdl64")
     parser.add_argument(
+        "--describe-turns", type=int, default=2, choices=(1, 2, 4), help="see RecognizerConfig"
+    )
+    parser.add_argument(
         "--fusion-weights", type=float, nargs="*", default=[], help="also rank by tau + w * sim"
     )
     args = parser.parse_args()
     config, params = load_pretrained(args.checkpoint)
     net = Network(config)
     scans = load_scan_set(parse_sources(args.sources), config.voxel, args.sensor, args.stride)
-    print(f"weights: {args.checkpoint}; sources: {args.sources}; every {args.stride}th scan")
-    result = split_by_heading(net, params, scans, args.k, fusion=tuple(args.fusion_weights))
+    print(
+        f"weights: {args.checkpoint}; sources: {args.sources}; every {args.stride}th scan; "
+        f"describe_turns {args.describe_turns}"
+    )
+    result = split_by_heading(
+        net,
+        params,
+        scans,
+        args.k,
+        fusion=tuple(args.fusion_weights),
+        describe_turns=args.describe_turns,
+    )
     print(format_table(result))
     print("pooled Recall@1 (%): " + ", ".join(f"{m} {v:.1f}" for m, v in pooled(result).items()))
 

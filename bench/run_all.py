@@ -37,6 +37,7 @@ from c2f_jax import metrics
 from c2f_jax.config import TURNS
 from c2f_jax.evaluation import EvalConfig, evaluate
 from c2f_jax.paths import cache_dir
+from c2f_jax.pipeline import RecognizerConfig
 from c2f_jax.report import jsonable
 
 SEQUENCES = ("00", "02", "05", "06", "07", "08")
@@ -89,9 +90,16 @@ def parse() -> argparse.Namespace:
     parser.add_argument(
         "--verify-turns",
         type=int,
-        default=2,
+        default=RecognizerConfig.verify_turns,
         choices=TURNS,
-        help="query views the overlap head verifies (1: the paper; 2: also turned 180 deg)",
+        help="query views the overlap head verifies (1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
+    )
+    parser.add_argument(
+        "--describe-turns",
+        type=int,
+        default=RecognizerConfig.describe_turns,
+        choices=TURNS,
+        help="views whose descriptors are summed into each scan's (1: the paper; 2: also turned 180 deg)",
     )
     args = parser.parse_args()
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
@@ -134,6 +142,7 @@ def run_key(args, checkpoint: str, model: str | None, sequence: str) -> dict[str
         "exclude": args.exclude,
         "scan_context": args.scan_context,
         "verify_turns": args.verify_turns,
+        "describe_turns": args.describe_turns,
         "model": model,
         "weights": weights_fingerprint(checkpoint),
     }
@@ -183,6 +192,7 @@ def eval_config(args, checkpoint, model, sequence: str, **changes) -> EvalConfig
         plots=False,
         scan_context=args.scan_context,
         verify_turns=args.verify_turns,
+        describe_turns=args.describe_turns,
     )
     return dataclasses.replace(base, **changes)
 

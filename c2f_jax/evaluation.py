@@ -51,8 +51,9 @@ class EvalConfig:
     ``stride``: every stride-th scan; default :data:`DEMO_STRIDE` for ``sim``, else 1.
     ``sequence``: default per dataset (:data:`DEFAULT_SEQUENCE`; ``folder``: the root itself).
     ``scan_context``: also run the Scan Context baseline (needs poses) for the table.
-    ``verify_turns``: views of the query the overlap head verifies (see
-    :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's).
+    ``verify_turns``: views of the query the overlap head verifies; ``describe_turns``: views
+    whose descriptors are summed into each scan's descriptor (see
+    :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for both).
     """
 
     dataset: str = "sim"
@@ -68,7 +69,8 @@ class EvalConfig:
     exclude: int = metrics.EXCLUDE
     radius: float = metrics.RADIUS
     threshold: float = 0.5
-    verify_turns: int = 2
+    verify_turns: int = 4
+    describe_turns: int = 1
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -376,6 +378,7 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
         exclude=config.exclude,
         threshold=config.threshold,
         verify_turns=config.verify_turns,
+        describe_turns=config.describe_turns,
     )
     has_poses = sequence.positions_2d is not None
     baseline = ScanContextBaseline(config.exclude) if config.scan_context and has_poses else None

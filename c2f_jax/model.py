@@ -12,7 +12,8 @@ functions jitted once per instance::
     desc = net.describe_bev(params, bev)                # the same from the grid, any ``turns``
     entry = net.prepare_candidate(params, feat)         # database side, once per scan
     tau, map_q, map_c = net.verify(params, feat[0], entry)   # cands: [K, h, w, C] or Entry[K]
-    views = net.encode_turns(params, bev)               # [B, T, h, w, C]: the scan turned T ways
+    views = net.encode_turns(params, bev, turns=2)      # [B, T, h, w, C]: the scan turned T ways
+    desc = net.describe_turned(params, views, turns=2)  # [B, D]: summed over the views
     tau, turn = net.verify_turned(params, views[0], entry)   # best tau over the query's views
 
 Fast route for a database: at insertion store ``prepare_candidate(params, feat[None])`` (optionally
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 
 from c2f_jax import compact, overlap
 from c2f_jax.config import ModelConfig, get_config
-from c2f_jax.descriptor import Descriptor, quarter_turns
+from c2f_jax.descriptor import Descriptor, l2_normalize, quarter_turns
 from c2f_jax.encoder import Encoder, active_mask, pooled_masks
 
 Params = dict[str, Any]
@@ -43,6 +44,7 @@ _JITTED: dict[str, tuple[str, ...]] = {
     "encode_turns": ("turns",),
     "describe": (),
     "describe_bev": (),
+    "describe_turned": ("turns",),
     "overlap_logits": (),
     "prepare_candidate": (),
     "verify": (),
@@ -153,6 +155,31 @@ class Network:
         self._check(feat.reshape(b * turns, *feat.shape[2:]), self.config.feature_shape, "feat")
         mask = self.apply_feature_mask(feat) if mask is None else mask
         return self.descriptor.apply({"params": params["descriptor"]}, feat, mask)
+
+    def apply_describe_turned(self, params: Params, views: jax.Array, turns: int = 2) -> jax.Array:
+        """Test-time turn averaging: ``[B, T, h, w, C]`` views of :meth:`apply_encode_turns`
+        (``T >= turns``) -> ``[B, D]``, the L2-normalized sum of the descriptors of the views
+        turned by :func:`~c2f_jax.descriptor.quarter_turns` ``(turns)`` (every ``T // turns``-th).
+
+        The grid is centred on the sensor, so turning the scan by one of those turns permutes
+        the views: the result is exactly invariant to it (``turns = 2``: reverse revisits),
+        though the encoder is not. ``turns = 1`` is :meth:`apply_describe` of view 0. Needs a
+        descriptor config with ``turns = 1`` (one that pools turned views is invariant already).
+        """
+        if self.config.descriptor.turns != 1:
+            raise ValueError(
+                f"describe_turned: config {self.config.name!r} already pools "
+                f"{self.config.descriptor.turns} turned views; use describe"
+            )
+        b, t = views.shape[:2]
+        if views.ndim != 5 or t < turns or t % turns:
+            raise ValueError(
+                f"describe_turned: need [B, T, h, w, C] views with T a multiple of {turns} "
+                f"(encode_turns), got {tuple(views.shape)}"
+            )
+        chosen = views[:, :: t // turns]
+        desc = self.apply_describe(params, chosen.reshape(b * turns, 1, *views.shape[2:]))
+        return l2_normalize(jnp.sum(desc.reshape(b, turns, -1), axis=1))
 
     def apply_describe_bev(self, params: Params, bev: jax.Array) -> jax.Array:
         """``[B, X, Y, Z]`` -> ``[B, D]``: :meth:`apply_describe` of :meth:`apply_encode_turns`."""

@@ -38,7 +38,11 @@ class RecognizerConfig:
     ``verify_turns``: verify the query as it is and turned by 180 degrees (2), by every quarter
     turn (4) or only as it is (1, the paper), keeping each candidate's best tau. The overlap
     head is not rotation-equivariant, so a reverse revisit is only recognised against the
-    turned query; each turn costs one more encoder pass and ``k`` more pair verifications."""
+    turned query; each turn costs one more encoder pass and ``k`` more pair verifications.
+    ``describe_turns``: the descriptor of every scan is the normalized sum of the descriptors of
+    the scan as it is and turned by 180 degrees (2), by every quarter turn (4), or of the scan
+    alone (1, the paper); see :meth:`~c2f_jax.model.Network.apply_describe_turned`. It shares
+    the encoder passes of ``verify_turns`` (the larger of the two is run)."""
 
     mode: str = "cf"
     k: int = 25
@@ -48,7 +52,8 @@ class RecognizerConfig:
     initial_capacity: int = 256
     chunk: int = 32
     storage: str = "float32"
-    verify_turns: int = 2
+    verify_turns: int = 4
+    describe_turns: int = 1
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -57,8 +62,9 @@ class RecognizerConfig:
             raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
         if self.initial_capacity < 1:
             raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
-        if self.verify_turns not in TURNS:
-            raise ValueError(f"verify_turns must be one of {TURNS}, got {self.verify_turns}")
+        for name in ("verify_turns", "describe_turns"):
+            if getattr(self, name) not in TURNS:
+                raise ValueError(f"{name} must be one of {TURNS}, got {getattr(self, name)}")
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 
@@ -200,8 +206,19 @@ class PlaceRecognizer:
         self.model_config = network.config
         self._select, self._verify_at, self._prepare = _kernels(network)
         self._store = GrowingStore(max(config.initial_capacity, config.depth))
-        self._turns = max(self.model_config.descriptor.turns, config.verify_turns)
+        pooled = self.model_config.descriptor.turns
+        if pooled > 1 and config.describe_turns > 1:
+            raise ValueError(
+                f"describe_turns={config.describe_turns}: the descriptor of config "
+                f"{self.model_config.name!r} already pools {pooled} turned views; use 1"
+            )
+        self._turns = max(pooled, config.verify_turns, config.describe_turns)
         self._encode_turns = functools.partial(network.encode_turns, turns=self._turns)
+        if pooled > 1:
+            step = self._turns // pooled
+            self._describe = lambda params, views: network.describe(params, views[:, ::step])
+        else:
+            self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
 
     def __len__(self) -> int:
         return self._store.size
@@ -219,16 +236,15 @@ class PlaceRecognizer:
 
     def embed(self, scan, timings: dict[str, float] | None = None):
         """Views ``[T, h, w, C]`` (view 0: the BEV feature of the scan as it is, then the scan
-        turned as :func:`~c2f_jax.descriptor.quarter_turns` lists, ``T`` the larger of the
-        descriptor's ``turns`` and ``verify_turns``) and descriptor ``[D]`` of a scan (``Scan``
-        or ``[N, 3+]``)."""
+        turned as :func:`~c2f_jax.descriptor.quarter_turns` lists, ``T`` the largest of the
+        descriptor's ``turns``, ``verify_turns`` and ``describe_turns``) and descriptor ``[D]``
+        of a scan (``Scan`` or ``[N, 3+]``)."""
         timings = {} if timings is None else timings
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
         bev = _timed(timings, "voxelize", voxelize_scan, points, self.model_config.voxel, source)
         views = _timed(timings, "encode", self._encode_turns, self.params, bev[None])
-        described = views[:, :: self._turns // self.model_config.descriptor.turns]
-        desc = _timed(timings, "describe", self.network.describe, self.params, described)
+        desc = _timed(timings, "describe", self._describe, self.params, views)
         return views[0], desc[0]
 
     def add(self, scan) -> int:

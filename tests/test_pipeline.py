@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from toyseq import ToySequence, tiny_network
 
+from c2f_jax.descriptor import quarter_turns
 from c2f_jax.model import Network
 from c2f_jax.pipeline import GrowingStore, PlaceRecognizer, RecognizerConfig
 from c2f_jax.voxelize import voxelize_scan
@@ -33,6 +34,7 @@ def online(mode: str, storage: str = "float32"):
         chunk=8,
         storage=storage,
         verify_turns=1,  # the paper: the query as it is
+        describe_turns=1,
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -155,22 +157,41 @@ def test_bad_config():
         RecognizerConfig(verify_turns=3)
 
 
-@pytest.mark.parametrize("turns, verify_turns", [(2, 2), (2, 1), (1, 2)])
-def test_turned_views_in_the_pipeline(turns, verify_turns):
+@pytest.mark.parametrize(
+    "turns, verify_turns, describe_turns", [(2, 2, 1), (2, 1, 1), (1, 2, 1), (1, 1, 2), (1, 2, 4)]
+)
+def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
     """CF scores are the best tau over the query's ``verify_turns`` views (180 deg apart); the
-    descriptor pools the model's ``turns`` views; the database keeps the plain feature."""
+    descriptor pools the model's ``turns`` views or sums the descriptors of ``describe_turns``
+    views; the database keeps the plain feature."""
     net, _ = tiny_network()
     desc = dataclasses.replace(net.config.descriptor, turns=turns)
     net = Network(net.config.replace(descriptor=desc))
     params = net.init(jax.random.key(0))
     scans = toy()[1][:24]
-    cfg = RecognizerConfig(mode="cf", k=3, num_ranked=3, exclude=4, verify_turns=verify_turns)
+    cfg = RecognizerConfig(
+        mode="cf",
+        k=3,
+        num_ranked=3,
+        exclude=4,
+        verify_turns=verify_turns,
+        describe_turns=describe_turns,
+    )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
     bevs = np.stack([voxelize_scan(s.points, net.config.voxel) for s in scans])
-    views = np.asarray(net.encode_turns(params, bevs, 2))
-    described = views if turns == 2 else views[:, :1]
-    np.testing.assert_allclose(rec.descriptors, net.describe(params, described), atol=1e-5)
+    views4 = np.asarray(net.encode_turns(params, bevs, 4))
+    views = views4[:, ::2]
+    if turns == 2:
+        want = np.asarray(net.describe(params, views))
+    else:
+        each = [
+            np.asarray(net.describe(params, views4[:, t : t + 1]))
+            for t in quarter_turns(describe_turns)
+        ]
+        total = np.sum(each, axis=0)
+        want = total / np.linalg.norm(total, axis=1, keepdims=True)
+    np.testing.assert_allclose(rec.descriptors, want, atol=1e-5)
     for r in results[-5:]:
         got = r.candidates[:3]
         per_view = [np.asarray(net.verify(params, v, views[got, 0])[0]) for v in views[r.index]]
@@ -179,3 +200,36 @@ def test_turned_views_in_the_pipeline(turns, verify_turns):
         tau, turn = net.verify_turned(params, views[r.index], views[got, 0])
         np.testing.assert_allclose(tau, np.max(per_view, axis=0), atol=1e-6)
         np.testing.assert_array_equal(turn, np.argmax(per_view, axis=0))
+
+
+def test_a_pooling_descriptor_refuses_summed_turns():
+    net, _ = tiny_network()
+    desc = dataclasses.replace(net.config.descriptor, turns=2)
+    net = Network(net.config.replace(descriptor=desc))
+    with pytest.raises(ValueError, match="already pools"):
+        PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig(describe_turns=2))
+    with pytest.raises(ValueError, match="describe_turns"):
+        RecognizerConfig(describe_turns=3)
+
+
+@pytest.mark.parametrize("describe_turns, angle", [(2, np.pi), (4, np.pi / 2)])
+def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turns, angle):
+    """A scan and the same scan turned by 180 (or 90) degrees about the sensor get the same
+    descriptor with ``describe_turns`` 2 (or 4), though the encoder is not equivariant."""
+    net, params = tiny_network()
+    points = toy()[1][5].points
+    c, s = np.cos(angle), np.sin(angle)
+    turned = points.copy()
+    turned[:, 0], turned[:, 1] = (
+        c * points[:, 0] - s * points[:, 1],
+        s * points[:, 0] + c * points[:, 1],
+    )
+
+    def descriptor(cloud, turns):
+        rec = PlaceRecognizer(net, params, RecognizerConfig(verify_turns=1, describe_turns=turns))
+        return np.asarray(rec.embed(cloud)[1])
+
+    np.testing.assert_allclose(
+        descriptor(points, describe_turns), descriptor(turned, describe_turns), atol=1e-5
+    )
+    assert not np.allclose(descriptor(points, 1), descriptor(turned, 1), atol=1e-3)

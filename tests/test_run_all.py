@@ -13,7 +13,15 @@ import run_all  # noqa: E402
 
 
 def _args(tmp_path: Path, **changes) -> argparse.Namespace:
-    base = dict(stride=10, limit=None, exclude=5, scan_context=True, verify_turns=2, out=tmp_path)
+    base = dict(
+        stride=10,
+        limit=None,
+        exclude=5,
+        scan_context=True,
+        verify_turns=2,
+        describe_turns=2,
+        out=tmp_path,
+    )
     return argparse.Namespace(**{**base, **changes})
 
 
@@ -40,7 +48,14 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "change", [{"stride": 1}, {"exclude": 50}, {"scan_context": False}, {"verify_turns": 1}]
+    "change",
+    [
+        {"stride": 1},
+        {"exclude": 50},
+        {"scan_context": False},
+        {"verify_turns": 1},
+        {"describe_turns": 1},
+    ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
     old = _args(tmp_path)
