@@ -53,6 +53,35 @@ def revisits(
     return out
 
 
+def revisit_geometry(
+    positions_2d: np.ndarray, exclude: int = EXCLUDE, radius: float = RADIUS, reach: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """How each scan revisits a place: ``(distance [N], turn [N])``.
+
+    ``distance``: metres to the nearest database scan (index ``< i - exclude``), ``inf`` for
+    scans with none within ``radius``; ``turn``: degrees (0-180) between the directions of
+    travel of the scan and of that nearest one, ``nan`` where there is no revisit. 0 is a
+    same-direction revisit, 180 a reverse one, 90 a crossing. The direction of travel at a scan
+    joins the positions ``reach`` metres of path behind and ahead of it, so a stopped car keeps
+    the heading it arrived (or leaves) with.
+    """
+    pos = np.asarray(positions_2d, np.float64)
+    n = len(pos)
+    has = revisits(pos, exclude, radius)
+    path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+    ahead = np.minimum(np.searchsorted(path, path + reach), n - 1)
+    behind = np.maximum(np.searchsorted(path, path - reach, side="right") - 1, 0)
+    travel = pos[ahead] - pos[behind]
+    heading = np.arctan2(travel[:, 1], travel[:, 0])
+    distance, turn = np.full(n, np.inf), np.full(n, np.nan)
+    for i in np.flatnonzero(has):
+        d = np.linalg.norm(pos[: i - exclude] - pos[i], axis=1)
+        j = int(np.argmin(d))
+        distance[i] = d[j]
+        turn[i] = np.degrees(abs(np.angle(np.exp(1j * (heading[i] - heading[j])))))
+    return distance, turn
+
+
 def match_correct(
     positions_2d: np.ndarray, queries: np.ndarray, candidates: np.ndarray, radius: float = RADIUS
 ) -> np.ndarray:

@@ -1,0 +1,103 @@
+"""Recall@1 of finished evaluation runs, split by how each query revisits its place.
+
+Kinds, from :func:`c2f_jax.metrics.revisit_geometry` (the query against its nearest database
+scan): ``same`` (directions of travel less than 30 degrees apart), ``crossing`` (30 to 150:
+through an intersection on another road), ``reverse`` (more than 150); each ``near`` (the
+nearest database scan is less than ``--far`` m away) or ``far``. Per kind: AD (the nearest
+descriptor is right), top-K (one of the K candidates is: the ceiling of CF) and CF (the
+verified ranking's first is).
+
+    python bench/revisit_kinds.py .cache/run_all_full/runs/sim-*-cf-*
+    python bench/revisit_kinds.py results/latest
+
+Reads each run folder's ``config.json`` and ``rankings.npz`` (``evaluate.py`` writes both) and
+the sequence's poses (for ``sim``, from the render cache).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from c2f_jax import metrics
+
+KINDS = ("same", "crossing", "reverse")
+
+
+def kind_labels(distance: np.ndarray, turn: np.ndarray, far: float) -> np.ndarray:
+    """``[N]`` labels ``"<kind> <near|far>"`` (``""`` where there is no revisit)."""
+    kind = np.where(turn < 30, "same", np.where(turn > 150, "reverse", "crossing"))
+    reach = np.where(distance < far, "near", "far")
+    return np.where(np.isfinite(distance), np.char.add(np.char.add(kind, " "), reach), "")
+
+
+def split_hits(
+    positions: np.ndarray, rankings: dict, exclude: int, radius: float, k: int, far: float
+):
+    """``{label: {"AD": [...], "top-K": [...], "CF": [...]}}`` hits of the revisit queries."""
+    distance, turn = metrics.revisit_geometry(positions, exclude, radius)
+    labels = kind_labels(distance, turn, far)
+    queries = np.asarray(rankings["queries"])
+    right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
+    first = metrics.match_correct(
+        positions, queries, np.asarray(rankings["ranking"])[:, :1], radius
+    )
+    out: dict[str, dict[str, list[bool]]] = {}
+    for row, q in enumerate(queries):
+        if labels[q]:
+            hits = out.setdefault(str(labels[q]), {"AD": [], "top-K": [], "CF": []})
+            hits["AD"].append(bool(right[row, 0]))
+            hits["top-K"].append(bool(right[row, :k].any()))
+            hits["CF"].append(bool(first[row, 0]))
+    return out
+
+
+def run_positions(folder: Path) -> tuple[np.ndarray, dict]:
+    """2-D positions of the scans a run folder evaluated, and its ``eval`` config."""
+    from c2f_jax.evaluation import EvalConfig, load_sequence
+
+    saved = json.loads((folder / "config.json").read_text())["eval"]
+    names = {f.name for f in dataclasses.fields(EvalConfig)}
+    config = EvalConfig(**{k: v for k, v in saved.items() if k in names}).resolved()
+    positions = load_sequence(config).positions_2d
+    if positions is None:
+        raise SystemExit(f"{folder}: the sequence has no poses, so revisits are unknown")
+    return np.asarray(positions), saved
+
+
+def format_rows(name: str, hits: dict) -> list[str]:
+    rows = []
+    for kind in KINDS:
+        for reach in ("near", "far"):
+            h = hits.get(f"{kind} {reach}")
+            if h:
+                cells = " | ".join(f"{100 * np.mean(v):.1f}" for v in h.values())
+                rows.append(f"| {name} | {kind}, {reach} | {len(h['AD'])} | {cells} |")
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (evaluate.py, mode cf)")
+    parser.add_argument("--far", type=float, default=6.0, help="metres: near / far revisits")
+    args = parser.parse_args()
+    lines = ["| run | revisit | queries | AD | top-K | CF |", "|---|---|---|---|---|---|"]
+    for folder in args.runs:
+        positions, saved = run_positions(folder)
+        with np.load(folder / "rankings.npz") as f:
+            rankings = {key: f[key] for key in f.files}
+        hits = split_hits(
+            positions, rankings, saved["exclude"], saved["radius"], saved["k"], args.far
+        )
+        lines += format_rows(folder.name, hits)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

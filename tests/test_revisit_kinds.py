@@ -1,0 +1,67 @@
+"""metrics.revisit_geometry and bench/revisit_kinds.py: same, reverse and crossing revisits."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from c2f_jax import metrics
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+import revisit_kinds  # noqa: E402
+
+
+def drive() -> tuple[np.ndarray, dict[str, slice]]:
+    """East along y=0, back west along y=3, east again along y=-5, then north across x=50."""
+    x = np.arange(0.0, 100.0)
+    legs = {
+        "first": np.stack([x, np.zeros_like(x)], 1),
+        "reverse": np.stack([x[::-1], np.full_like(x, 3.0)], 1),
+        "same_far": np.stack([x, np.full_like(x, -5.0)], 1),
+        "crossing": np.stack([np.full(60, 50.0), np.arange(-30.0, 30.0)], 1),
+    }
+    spans, start = {}, 0
+    for name, leg in legs.items():
+        spans[name] = slice(start, start + len(leg))
+        start += len(leg)
+    return np.concatenate(list(legs.values())), spans
+
+
+def test_geometry_tells_the_kinds_apart():
+    pos, spans = drive()
+    distance, turn = metrics.revisit_geometry(pos, exclude=20, radius=10.0)
+    assert np.all(np.isinf(distance[spans["first"]]))
+    middle = lambda s: slice(s.start + 10, s.stop - 10)  # noqa: E731
+    np.testing.assert_allclose(distance[middle(spans["reverse"])], 3.0)
+    np.testing.assert_allclose(turn[middle(spans["reverse"])], 180.0, atol=1e-6)
+    same = middle(spans["same_far"])
+    assert np.all(turn[same] < 1e-6) and np.all(distance[same] == 5.0)  # the first leg is nearest
+    cross = spans["crossing"].start + 30  # at (50, 0): on the first leg
+    assert distance[cross] == 0.0 and abs(turn[cross] - 90.0) < 1e-6
+    labels = revisit_kinds.kind_labels(distance, turn, far=4.0)
+    assert labels[spans["reverse"].start + 50] == "reverse near"
+    assert labels[spans["same_far"].start + 50] == "same far"
+    assert labels[cross] == "crossing near" and labels[0] == ""
+
+
+def test_split_counts_hits_per_kind():
+    pos, spans = drive()
+    queries = np.arange(len(pos))
+    nearest = np.array(
+        [np.argmin(np.linalg.norm(pos[: max(1, q - 20)] - pos[q], axis=1)) for q in queries]
+    )
+    wrong = np.zeros_like(nearest)  # scan 0 at (0, 0): right only for queries near the origin
+    rankings = {
+        "queries": queries,
+        "candidates": np.stack([wrong, nearest], 1),
+        "ranking": nearest[:, None],
+    }
+    hits = revisit_kinds.split_hits(pos, rankings, exclude=20, radius=10.0, k=2, far=4.0)
+    n_revisits = int(metrics.revisits(pos, exclude=20, radius=10.0).sum())
+    assert sum(len(h["AD"]) for h in hits.values()) == n_revisits
+    for h in hits.values():
+        assert all(h["top-K"]) and all(h["CF"])
+    assert np.mean(hits["reverse near"]["AD"]) < 0.2
+    table = revisit_kinds.format_rows("toy", hits)
+    assert any("| toy | crossing, near |" in row for row in table)
