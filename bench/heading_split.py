@@ -8,7 +8,9 @@ more than 90 degrees apart). Reported per source and direction:
 * ``top-K``: one of the ``K`` nearest descriptors is (the ceiling of coarse-to-fine);
 * ``CF``: the candidate with the highest overlap score tau is (the query as it is);
 * ``CF-turned``: the same with each candidate's best tau over the query and the query turned by
-  180 degrees (``RecognizerConfig.verify_turns = 2``, the default of the pipeline);
+  180 degrees (``RecognizerConfig.verify_turns = 2``);
+* ``CF-4turns``: the best tau over the query turned by every quarter turn (``verify_turns = 4``,
+  the default of the pipeline);
 * ``CF-turned+w``: for each ``--fusion-weights`` w, ranked by ``tau + w * (1 - d^2 / 2)`` (d: the
   descriptor distance), pooled over sources and directions (an offline check, not a pipeline mode).
 
@@ -26,11 +28,12 @@ import numpy as np
 
 from c2f_jax import metrics
 from c2f_jax.model import Network
+from c2f_jax.pipeline import RecognizerConfig
 from c2f_jax.training.cache import load_scan_set, parse_sources
 from c2f_jax.training.checkpointing import load_pretrained
 from c2f_jax.training.evaluate import padded_map
 
-METHODS = ("AD", "top-K", "CF", "CF-turned")
+METHODS = ("AD", "top-K", "CF", "CF-turned", "CF-4turns")
 
 
 def split_by_heading(
@@ -40,7 +43,7 @@ def split_by_heading(
     k: int = 25,
     exclude_frames: int = 50,
     fusion: tuple[float, ...] = (),
-    describe_turns: int = 2,
+    describe_turns: int = RecognizerConfig.describe_turns,
 ) -> dict:
     """``{source: {method: {"same": [hits], "reverse": [hits]}}}`` over the revisit queries
     (methods: :data:`METHODS` and ``CF-turned+w`` for each weight ``w`` of ``fusion``).
@@ -48,7 +51,7 @@ def split_by_heading(
     pooled_turns = net.config.descriptor.turns
     if pooled_turns > 1:
         describe_turns = 1
-    turns = max(2, pooled_turns, describe_turns)
+    turns = 4
     views = padded_map(
         lambda i: net.encode_turns(params, scans.bev(i), turns).astype(np.float16),
         np.arange(len(scans)),
@@ -78,15 +81,15 @@ def split_by_heading(
             ok = near[top] < metrics.RADIUS
             cands = v[top, 0].astype(np.float32)
             taus = [
-                np.asarray(net.verify(params, view, cands)[0])
-                for view in v[q, :: turns // 2].astype(np.float32)
+                np.asarray(net.verify(params, view, cands)[0]) for view in v[q].astype(np.float32)
             ]
             hits["AD"][kind].append(ok[0])
             hits["top-K"][kind].append(ok.any())
             hits["CF"][kind].append(ok[np.argmax(taus[0])])
-            hits["CF-turned"][kind].append(ok[np.argmax(np.maximum(*taus))])
+            hits["CF-turned"][kind].append(ok[np.argmax(np.maximum(taus[0], taus[2]))])
+            hits["CF-4turns"][kind].append(ok[np.argmax(np.max(taus, axis=0))])
             for w, name in zip(fusion, fused_names(fusion)):
-                score = np.maximum(*taus) + w * (1.0 - dist[top] / 2.0)
+                score = np.maximum(taus[0], taus[2]) + w * (1.0 - dist[top] / 2.0)
                 hits[name][kind].append(ok[np.argmax(score)])
         out[scans.names[s]] = hits
     return out
@@ -132,7 +135,11 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=25)
     parser.add_argument("--sensor", default="hdl64")
     parser.add_argument(
-        "--describe-turns", type=int, default=2, choices=(1, 2, 4), help="see RecognizerConfig"
+        "--describe-turns",
+        type=int,
+        default=RecognizerConfig.describe_turns,
+        choices=(1, 2, 4),
+        help="see RecognizerConfig",
     )
     parser.add_argument(
         "--fusion-weights", type=float, nargs="*", default=[], help="also rank by tau + w * sim"

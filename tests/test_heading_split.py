@@ -25,7 +25,7 @@ def test_split_counts_each_query_once_and_respects_the_top_k(tmp_path):
     assert len(hits["AD"]["same"]) + len(hits["AD"]["reverse"]) == queries > 0
     for kind in ("same", "reverse"):
         top = np.asarray(hits["top-K"][kind], bool)
-        for method in ("AD", "CF", "CF-turned"):
+        for method in ("AD", "CF", "CF-turned", "CF-4turns"):
             assert not np.any(np.asarray(hits[method][kind], bool) & ~top)
     assert "| direction |" in heading_split.format_table(result)
     assert hits["CF-turned+0"] == hits["CF-turned"]  # weight 0 is the plain turned ranking
