@@ -88,6 +88,7 @@ def main() -> None:
     parser.add_argument("--far", type=float, default=6.0, help="metres: near / far revisits")
     args = parser.parse_args()
     lines = ["| run | revisit | queries | AD | top-K | CF |", "|---|---|---|---|---|---|"]
+    pooled: dict[str, dict[str, list[bool]]] = {}
     for folder in args.runs:
         positions, saved = run_positions(folder)
         with np.load(folder / "rankings.npz") as f:
@@ -96,6 +97,11 @@ def main() -> None:
             positions, rankings, saved["exclude"], saved["radius"], saved["k"], args.far
         )
         lines += format_rows(folder.name, hits)
+        for label, h in hits.items():
+            for method, v in h.items():
+                pooled.setdefault(label, {}).setdefault(method, []).extend(v)
+    if len(args.runs) > 1:
+        lines += format_rows("all runs", pooled)
     print("\n".join(lines))
 
 
