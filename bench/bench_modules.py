@@ -106,10 +106,7 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
     desc = net.describe(params, views)[0]
     turned = net.encode_turns(params, bevs[:1], VIEWS)  # the pipeline's views of the query
     verified = turned[0, :: VIEWS // DEFAULTS.verify_turns]
-    if cfg.descriptor.turns == 1:
-        describe_turned = (net.describe_turned, params, turned, DEFAULTS.describe_turns)
-    else:
-        describe_turned = (net.describe, params, views)
+    describe_turns = DEFAULTS.describe_turns if cfg.descriptor.turns == 1 else 1
     singles = [jax.tree.map(lambda x, i=i: x[i : i + 1], entries) for i in range(k)]
 
     def loop(q):
@@ -128,7 +125,9 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
         "verify_loop": timed(loop, query, repeats=max(1, repeats // 2)),
         "insert": timed(net.prepare_candidate, params, query, repeats=repeats),
         "encode_turned": timed(net.encode_turns, params, bevs[:1], VIEWS, repeats=repeats),
-        "describe_turned": timed(*describe_turned, repeats=repeats),
+        "describe_turned": timed(
+            net.describe_turned, params, turned, describe_turns, repeats=repeats
+        ),
         "verify_turned_vmap": timed(net.verify_turned, params, verified, entries, repeats=repeats),
     }
     ms = {key: wall for key, (wall, _) in both.items()}

@@ -48,21 +48,17 @@ def split_by_heading(
     """``{source: {method: {"same": [hits], "reverse": [hits]}}}`` over the revisit queries
     (methods: :data:`METHODS` and ``CF-turned+w`` for each weight ``w`` of ``fusion``).
     Descriptors as the pipeline makes them with ``RecognizerConfig.describe_turns``."""
-    pooled_turns = net.config.descriptor.turns
-    if pooled_turns > 1:
-        describe_turns = 1
+    if net.config.descriptor.turns > 1:
+        describe_turns = 1  # a pooling descriptor is turn-invariant already
     turns = 4
     views = padded_map(
         lambda i: net.encode_turns(params, scans.bev(i), turns).astype(np.float16),
         np.arange(len(scans)),
         8,
     )
-    if pooled_turns > 1:
-        step = turns // pooled_turns
-        describe = lambda v: net.describe(params, v[:, ::step])  # noqa: E731
-    else:
-        describe = lambda v: net.describe_turned(params, v, describe_turns)  # noqa: E731
-    desc = padded_map(lambda v: describe(v.astype(np.float32)), views, 64)
+    desc = padded_map(
+        lambda v: net.describe_turned(params, v.astype(np.float32), describe_turns), views, 64
+    )
     out = {}
     for s in np.unique(scans.seq):
         idx = np.flatnonzero(scans.seq == s)

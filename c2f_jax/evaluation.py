@@ -69,8 +69,8 @@ class EvalConfig:
     exclude: int = metrics.EXCLUDE
     radius: float = metrics.RADIUS
     threshold: float = 0.5
-    verify_turns: int = 4
-    describe_turns: int = 1
+    verify_turns: int = RecognizerConfig.verify_turns
+    describe_turns: int = RecognizerConfig.describe_turns
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True

@@ -157,26 +157,30 @@ class Network:
         return self.descriptor.apply({"params": params["descriptor"]}, feat, mask)
 
     def apply_describe_turned(self, params: Params, views: jax.Array, turns: int = 2) -> jax.Array:
-        """Test-time turn averaging: ``[B, T, h, w, C]`` views of :meth:`apply_encode_turns`
-        (``T >= turns``) -> ``[B, D]``, the L2-normalized sum of the descriptors of the views
+        """Descriptor of a scan from its ``[B, T, h, w, C]`` views (:meth:`apply_encode_turns`,
+        ``T >= turns``) -> ``[B, D]``: the L2-normalized sum of the descriptors of the views
         turned by :func:`~c2f_jax.descriptor.quarter_turns` ``(turns)`` (every ``T // turns``-th).
 
         The grid is centred on the sensor, so turning the scan by one of those turns permutes
         the views: the result is exactly invariant to it (``turns = 2``: reverse revisits),
-        though the encoder is not. ``turns = 1`` is :meth:`apply_describe` of view 0. Needs a
-        descriptor config with ``turns = 1`` (one that pools turned views is invariant already).
+        though the encoder is not. ``turns = 1`` is :meth:`apply_describe` of view 0, or of the
+        views a descriptor config with ``turns > 1`` pools (such a config is invariant already
+        and takes only ``turns = 1``).
         """
-        if self.config.descriptor.turns != 1:
+        pooled = self.config.descriptor.turns
+        if views.ndim != 5 or views.shape[1] % max(turns, pooled):
             raise ValueError(
-                f"describe_turned: config {self.config.name!r} already pools "
-                f"{self.config.descriptor.turns} turned views; use describe"
+                f"describe_turned: need [B, T, h, w, C] views with T a multiple of "
+                f"{max(turns, pooled)} (encode_turns), got {tuple(views.shape)}"
             )
         b, t = views.shape[:2]
-        if views.ndim != 5 or t < turns or t % turns:
-            raise ValueError(
-                f"describe_turned: need [B, T, h, w, C] views with T a multiple of {turns} "
-                f"(encode_turns), got {tuple(views.shape)}"
-            )
+        if pooled > 1:
+            if turns != 1:
+                raise ValueError(
+                    f"describe_turned: config {self.config.name!r} already pools {pooled} "
+                    f"turned views; use turns=1"
+                )
+            return self.apply_describe(params, views[:, :: t // pooled])
         chosen = views[:, :: t // turns]
         desc = self.apply_describe(params, chosen.reshape(b * turns, 1, *views.shape[2:]))
         return l2_normalize(jnp.sum(desc.reshape(b, turns, -1), axis=1))

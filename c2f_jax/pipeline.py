@@ -214,11 +214,7 @@ class PlaceRecognizer:
             )
         self._turns = max(pooled, config.verify_turns, config.describe_turns)
         self._encode_turns = functools.partial(network.encode_turns, turns=self._turns)
-        if pooled > 1:
-            step = self._turns // pooled
-            self._describe = lambda params, views: network.describe(params, views[:, ::step])
-        else:
-            self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
+        self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
 
     def __len__(self) -> int:
         return self._store.size
