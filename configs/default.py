@@ -111,6 +111,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage3.clip = 1.0
     c.stage3.pair_weight = 2.0
     c.stage3.reinit = True  # start the head from a fresh init (its features changed)
+    c.stage3.hard_fraction = 0.0  # share of pairs with a descriptor confusion (head.py)
+    c.stage3.hard_pool = 25  # confusions per scan: its nearest descriptors of other places
     c.stage3.val_pairs = 96
     c.stage3.log_every = 10
     c.stage3.eval_every = 200

@@ -63,10 +63,11 @@ def test_stage2_can_train_the_encoder_and_stage3_refits_the_head(tmp_path, in_ba
     c.stage2.train_encoder = True
     c.stage2.in_batch = in_batch
     c.stage3.val_pairs = 8
+    c.stage3.hard_fraction = 0.5
     results = loop.train_and_evaluate(c, tmp_path / "run")
     assert results["stage2"]["best_step"] == 2 and results["stage3"]["best_step"] == 2
     rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
-    assert any("val_auc" in r for r in rows if r["stage"] == 3)
+    assert any("val_auc" in r and "val_auc_hard" in r for r in rows if r["stage"] == 3)
     _, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
     init = loop.Network(TINY).init(jax.random.PRNGKey(c.seed))
     assert _changed(exported["encoder"], init["encoder"])

@@ -23,72 +23,150 @@ from c2f_jax.training import checkpointing as ckpt_lib
 from c2f_jax.training import steps
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
-from c2f_jax.training.evaluate import padded_map
+from c2f_jax.training.evaluate import bev_descriptors, descriptors, padded_map
 from c2f_jax.training.metrics_log import MetricsLog
-from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose
+from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose, yaw_matrix
 
 
-def encode_set(net: Network, params, scans: ScanSet, batch: int = 32):
-    """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`."""
+def encode_set(net: Network, params, scans: ScanSet, batch: int = 32, turn: int = 0):
+    """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan turned by
+    ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` turns them)."""
     feats, masks = [], []
     for start in range(0, len(scans), batch):
-        bev = scans.bev(np.arange(start, min(start + batch, len(scans))))
+        bev = np.rot90(scans.bev(np.arange(start, min(start + batch, len(scans)))), turn, (1, 2))
         feats.append(padded_map(lambda b: net.encode(params, b), bev, batch))
         masks.append(padded_map(net.feature_mask, bev, batch))
     return np.concatenate(feats), np.concatenate(masks)
 
 
-def sample_pairs(scans: ScanSet, masks, voxel, rng: np.random.Generator, n: int):
-    """``n`` pairs ``(i, j, gt_i, gt_j, distance)``: 40 % within 10 m (other scans), 30 % within
-    60 m, 30 % farther than 80 m or from another sequence (distance inf)."""
+def sample_pairs(
+    scans: ScanSet,
+    masks,
+    voxel,
+    rng: np.random.Generator,
+    n: int,
+    hard: list[np.ndarray] | None = None,
+    hard_fraction: float = 0.0,
+    views: tuple[np.ndarray, np.ndarray] | None = None,
+):
+    """``n`` pairs ``(i, j, gt_i, gt_j, distance, turned)``: 40 % within 10 m (other scans), 30 %
+    within 60 m, 30 % farther than 80 m or from another sequence (distance inf).
+
+    With ``hard`` (per scan, the scans the descriptor confuses it with; :func:`hard_partners`),
+    a ``hard_fraction`` of the pairs are such confusions instead; with ``views`` (``turns [N]``
+    and the masks ``[N, h, w]`` of each scan turned that many quarter turns), half of those show
+    scan i turned (``turned``), as the pipeline's ``verify_turns`` shows every candidate the
+    turned query. Ground truth then comes from the turned mask and pose."""
     out = []
     while len(out) < n:
         i = int(rng.integers(len(scans)))
         same = scans.seq == scans.seq[i]
         d = np.where(same, np.linalg.norm(scans.positions - scans.positions[i], axis=1), np.inf)
-        r = rng.random()
-        if r < 0.4:
-            cand = np.flatnonzero((d < 10) & (np.arange(len(d)) != i))
-        elif r < 0.7:
-            cand = np.flatnonzero(d < 60)
+        turned = False
+        if hard is not None and len(hard[i]) and rng.random() < hard_fraction:
+            cand, turned = hard[i], views is not None and bool(rng.random() < 0.5)
         else:
-            cand = np.flatnonzero(d > 80)
+            r = rng.random()
+            if r < 0.4:
+                cand = np.flatnonzero((d < 10) & (np.arange(len(d)) != i))
+            elif r < 0.7:
+                cand = np.flatnonzero(d < 60)
+            else:
+                cand = np.flatnonzero(d > 80)
         if len(cand) == 0:
             continue
         j = int(rng.choice(cand))
+        mask_i = views[1][i] if turned else masks[i]
         if np.isfinite(d[j]):
             rel = planar_relative_pose(scans.poses[i], scans.poses[j])
-            gp, gq = overlap_ground_truth(masks[i], masks[j], rel, voxel)
+            if turned:  # the grid turned by k quarter turns is the frame turned by k * 90 deg
+                rel = rel @ yaw_matrix(-views[0][i] * np.pi / 2)
+            gp, gq = overlap_ground_truth(mask_i, masks[j], rel, voxel)
         else:
-            gp, gq = np.zeros_like(masks[i]), np.zeros_like(masks[j])
-        out.append((i, j, gp, gq, d[j]))
-    i, j, gp, gq, d = zip(*out)
-    return np.array(i), np.array(j), np.stack(gp), np.stack(gq), np.array(d)
+            gp, gq = np.zeros_like(mask_i), np.zeros_like(masks[j])
+        out.append((i, j, gp, gq, d[j], turned))
+    i, j, gp, gq, d, t = zip(*out)
+    return np.array(i), np.array(j), np.stack(gp), np.stack(gq), np.array(d), np.array(t)
+
+
+def hard_partners(
+    descriptors: np.ndarray, scans: ScanSet, pool: int, min_distance: float = 80.0
+) -> list[np.ndarray]:
+    """Per scan, its ``pool`` nearest descriptors ``[N, D]`` among scans farther than
+    ``min_distance`` m or of another sequence: the wrong candidates the head must reject."""
+    out = []
+    for i in range(len(scans)):
+        d = np.linalg.norm(scans.positions - scans.positions[i], axis=1)
+        neg = np.flatnonzero((d > min_distance) | (scans.seq != scans.seq[i]))
+        dist = np.sum((descriptors[neg] - descriptors[i]) ** 2, axis=1)
+        out.append(neg[np.argsort(dist)[:pool]])
+    return out
 
 
 class FeaturePairs:
-    """Stage-3 batches on precomputed features: a pure function of ``(seed, step)``."""
+    """Stage-3 batches on precomputed features: a pure function of ``(seed, step)``.
 
-    def __init__(self, net: Network, params, scans: ScanSet):
+    With ``hard_fraction > 0`` it also holds each scan's hard partners (descriptor neighbours
+    that are not the same place, :func:`hard_partners`) and one turned view per scan: ``turns``
+    ``[N]`` quarter turns drawn from ``seed``, ``turned_feats`` and ``turned_masks`` of the scan
+    encoded turned that way."""
+
+    def __init__(
+        self,
+        net: Network,
+        params,
+        scans: ScanSet,
+        hard_fraction: float = 0.0,
+        hard_pool: int = 25,
+        seed: int = 0,
+    ):
         self.scans, self.voxel = scans, net.config.voxel
         self.feats, self.masks = encode_set(net, params, scans)
+        self.hard_fraction, self.hard, self.views = hard_fraction, None, None
+        if hard_fraction > 0:
+            if net.config.descriptor.turns == 1:
+                desc = descriptors(net, params, self.feats[:, None])
+            else:
+                desc = bev_descriptors(net, params, scans)
+            self.hard = hard_partners(desc, scans, hard_pool)
+            self.turns = step_rng(seed, 106, 0).integers(1, 4, len(scans))
+            self.turned_feats = np.empty_like(self.feats)
+            self.turned_masks = np.empty_like(self.masks)
+            for k in (1, 2, 3):
+                idx = np.flatnonzero(self.turns == k)
+                f, m = encode_set(net, params, scans.subset(idx), turn=k)
+                self.turned_feats[idx], self.turned_masks[idx] = f, m
+            self.views = (self.turns, self.turned_masks)
 
-    def make(self, i, j, gp, gq) -> dict[str, np.ndarray]:
-        f, m = self.feats, self.masks
-        return dict(feat_p=f[i], feat_q=f[j], mask_p=m[i], mask_q=m[j], gt_p=gp, gt_q=gq)
+    def make(self, i, j, gp, gq, turned=None) -> dict[str, np.ndarray]:
+        """A batch of the pairs ``i``, ``j`` ``[B]`` (``turned [B]``: scan i seen turned)."""
+        turned = np.zeros(len(i), bool) if turned is None else turned
+        f, m = self.feats[i], self.masks[i]
+        if turned.any():
+            f[turned], m[turned] = self.turned_feats[i[turned]], self.turned_masks[i[turned]]
+        return dict(
+            feat_p=f, feat_q=self.feats[j], mask_p=m, mask_q=self.masks[j], gt_p=gp, gt_q=gq
+        )
+
+    def sample(self, rng: np.random.Generator, n: int):
+        """``n`` pairs as :func:`sample_pairs` draws them from these scans."""
+        return sample_pairs(
+            self.scans, self.masks, self.voxel, rng, n, self.hard, self.hard_fraction, self.views
+        )
 
     def batch(self, seed: int, step: int, size: int) -> dict[str, np.ndarray]:
-        rng = step_rng(seed, 5, step)
-        i, j, gp, gq, _ = sample_pairs(self.scans, self.masks, self.voxel, rng, size)
-        return self.make(i, j, gp, gq)
+        i, j, gp, gq, _, turned = self.sample(step_rng(seed, 5, step), size)
+        return self.make(i, j, gp, gq, turned)
 
 
 def tau_separation(net: Network, params, pairs: FeaturePairs, fixed, chunk: int = 32) -> dict:
-    """Mean tau of near (< 10 m) and far (> 80 m) pairs and the AUC between them."""
-    i, j, gp, gq, d = fixed
+    """Mean tau of near (< 10 m) and far (> 80 m) pairs and the AUC between them; with hard
+    pairs in ``fixed``, also ``auc_hard`` (near against the hard pairs alone)."""
+    i, j, gp, gq, d, turned = fixed
     tau = []
     for s in range(0, len(i), chunk):
-        b = pairs.make(i[s : s + chunk], j[s : s + chunk], gp[s : s + chunk], gq[s : s + chunk])
+        c = slice(s, s + chunk)
+        b = pairs.make(i[c], j[c], gp[c], gq[c], turned[c])
         lp, lq = net.overlap_logits(params, b["feat_p"], b["feat_q"], b["mask_p"], b["mask_q"])
         prob_p, prob_q = jax.nn.sigmoid(lp), jax.nn.sigmoid(lq)
         tau.append(np.asarray(overlap_score(prob_p, prob_q, b["mask_p"], b["mask_q"])))
@@ -98,11 +176,20 @@ def tau_separation(net: Network, params, pairs: FeaturePairs, fixed, chunk: int 
         raise ValueError(
             f"stage 3 validation needs near and far pairs, got {len(near)} and {len(far)}"
         )
-    return {
+    out = {
         "auc": float(np.mean(near[:, None] > far[None, :])),
         "tau_near": float(near.mean()),
         "tau_far": float(far.mean()),
     }
+    if pairs.hard is not None:
+        hard = tau[_hard_mask(pairs, i, j)]
+        if len(hard):
+            out["auc_hard"] = float(np.mean(near[:, None] > hard[None, :]))
+    return out
+
+
+def _hard_mask(pairs: FeaturePairs, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    return np.array([j[n] in pairs.hard[i[n]] for n in range(len(i))], bool)
 
 
 def run_stage3(
@@ -117,9 +204,10 @@ def run_stage3(
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
     fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[3], config.seed + 3)
     tic = time.time()
-    data, val_data = FeaturePairs(net, params, train), FeaturePairs(net, params, val)
-    rng = step_rng(config.seed, 105, 0)
-    fixed = sample_pairs(val, val_data.masks, model.voxel, rng, c.val_pairs)
+    hard = dict(hard_fraction=c.hard_fraction, hard_pool=c.hard_pool)
+    data = FeaturePairs(net, params, train, seed=config.seed, **hard)
+    val_data = FeaturePairs(net, params, val, seed=config.seed + 1, **hard)
+    fixed = val_data.sample(step_rng(config.seed, 105, 0), c.val_pairs)
     with ckpt_lib.Checkpointer(workdir / "stage3", max_to_keep=c.keep) as ckpt:
         abstract = loop._abstract(fresh)
         state = loop._restore_or_init(ckpt, fresh)
