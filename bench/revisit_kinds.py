@@ -10,6 +10,9 @@ verified ranking's first is).
     python bench/revisit_kinds.py .cache/run_all_full/runs/sim-*-cf-*
     python bench/revisit_kinds.py results/latest
 
+Then the verification misses: queries whose candidates hold the right place but whose first
+ranked is not, by how far the place CF picked lies from the query.
+
 Reads each run folder's ``config.json`` and ``rankings.npz`` (``evaluate.py`` writes both) and
 the sequence's poses (for ``sim``, from the render cache).
 """
@@ -56,6 +59,32 @@ def split_hits(
     return out
 
 
+MISS_BANDS = (10.0, 20.0, 60.0)
+
+
+def verification_misses(positions: np.ndarray, rankings: dict, radius: float, k: int) -> np.ndarray:
+    """Metres from each query to the place CF ranked first, over the queries whose ``k``
+    candidates hold a right place (within ``radius``) but whose first ranked is not one."""
+    queries = np.asarray(rankings["queries"])
+    right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
+    first = np.asarray(rankings["ranking"])[:, 0]
+    first_right = metrics.match_correct(positions, queries, first[:, None], radius)[:, 0]
+    missed = right[:, :k].any(axis=1) & ~first_right
+    return np.linalg.norm(positions[first[missed]] - positions[queries[missed]], axis=1)
+
+
+def format_misses(distances: np.ndarray) -> str:
+    edges = (*MISS_BANDS, np.inf)
+    bands = [
+        f"{lo:g}-{hi:g} m: {int(np.sum((distances >= lo) & (distances < hi)))}"
+        for lo, hi in zip(edges[:-1], edges[1:])
+    ]
+    return (
+        f"verification misses (right place among the candidates, not first): {len(distances)}; "
+        + ", ".join(bands)
+    )
+
+
 def run_positions(folder: Path) -> tuple[np.ndarray, dict]:
     """2-D positions of the scans a run folder evaluated, and its ``eval`` config."""
     from c2f_jax.evaluation import EvalConfig, load_sequence
@@ -89,6 +118,7 @@ def main() -> None:
     args = parser.parse_args()
     lines = ["| run | revisit | queries | AD | top-K | CF |", "|---|---|---|---|---|---|"]
     pooled: dict[str, dict[str, list[bool]]] = {}
+    misses = []
     for folder in args.runs:
         positions, saved = run_positions(folder)
         with np.load(folder / "rankings.npz") as f:
@@ -97,12 +127,14 @@ def main() -> None:
             positions, rankings, saved["exclude"], saved["radius"], saved["k"], args.far
         )
         lines += format_rows(folder.name, hits)
+        misses.append(verification_misses(positions, rankings, saved["radius"], saved["k"]))
         for label, h in hits.items():
             for method, v in h.items():
                 pooled.setdefault(label, {}).setdefault(method, []).extend(v)
     if len(args.runs) > 1:
         lines += format_rows("all runs", pooled)
     print("\n".join(lines))
+    print(format_misses(np.concatenate(misses)))
 
 
 if __name__ == "__main__":

@@ -65,3 +65,27 @@ def test_split_counts_hits_per_kind():
     assert np.mean(hits["reverse near"]["AD"]) < 0.2
     table = revisit_kinds.format_rows("toy", hits)
     assert any("| toy | crossing, near |" in row for row in table)
+
+
+def test_verification_misses_measure_how_far_the_wrong_pick_is():
+    pos, spans = drive()
+    queries = np.arange(len(pos))
+    nearest = np.array(
+        [np.argmin(np.linalg.norm(pos[: max(1, q - 20)] - pos[q], axis=1)) for q in queries]
+    )
+    wrong = np.zeros_like(nearest)
+    rankings = {"queries": queries, "candidates": np.stack([nearest, wrong], 1)}
+    right = metrics.match_correct(pos, queries, nearest[:, None], 10.0)[:, 0]
+    far_from_origin = ~metrics.match_correct(pos, queries, wrong[:, None], 10.0)[:, 0]
+    rankings["ranking"] = rankings["candidates"][:, ::-1]  # CF put scan 0 first: wrong when far
+    misses = revisit_kinds.verification_misses(pos, rankings, radius=10.0, k=2)
+    expected = np.linalg.norm(pos[right & far_from_origin], axis=1)
+    np.testing.assert_allclose(np.sort(misses), np.sort(expected))
+    assert len(misses) > 100
+    assert (
+        revisit_kinds.verification_misses(
+            pos, {**rankings, "ranking": nearest[:, None]}, 10.0, 2
+        ).size
+        == 0
+    )
+    assert "10-20 m" in revisit_kinds.format_misses(misses)

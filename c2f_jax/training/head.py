@@ -7,6 +7,12 @@ longer matches the features. The head is re-initialised (``stage3.reinit``) and 
 pairs of the training split (weighted per-cell BCE on both maps + the pair-level BCE on tau);
 encoder features are computed once, so a step costs only the head (~0.1-0.2 s for 16 pairs on
 2 CPU cores). Validation: the AUC of tau between pairs < 10 m apart and pairs > 80 m apart.
+
+``stage3.hard_fraction`` of the pairs pair a scan with one of the ``stage3.hard_pool`` scans of
+other places whose descriptors are nearest to its own: the candidates coarse-to-fine must
+reject. Half of them show the scan turned by a quarter turn, as ``verify_turns`` does. Re-fit
+from the shipped head (``--config.stage3.reinit=False``), these lift coarse-to-fine Recall@1 on
+the validation set (see c2f_jax/pretrained/small/TRAINING.md).
 """
 
 from __future__ import annotations
@@ -204,7 +210,8 @@ def run_stage3(
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
     fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[3], config.seed + 3)
     tic = time.time()
-    hard = dict(hard_fraction=c.hard_fraction, hard_pool=c.hard_pool)
+    # configs recorded before these keys existed resume without hard pairs
+    hard = dict(hard_fraction=c.get("hard_fraction", 0.0), hard_pool=c.get("hard_pool", 25))
     data = FeaturePairs(net, params, train, seed=config.seed, **hard)
     val_data = FeaturePairs(net, params, val, seed=config.seed + 1, **hard)
     fixed = val_data.sample(step_rng(config.seed, 105, 0), c.val_pairs)
