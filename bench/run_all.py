@@ -99,7 +99,7 @@ def parse() -> argparse.Namespace:
         type=int,
         default=RecognizerConfig.describe_turns,
         choices=TURNS,
-        help="views whose descriptors are summed into each scan's (1: the paper; 2: also turned 180 deg)",
+        help="views whose descriptors are summed into each scan's (1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
     )
     args = parser.parse_args()
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)

@@ -128,7 +128,7 @@ class FeaturePairs:
     ):
         self.scans, self.voxel = scans, net.config.voxel
         self.feats, self.masks = encode_set(net, params, scans)
-        self.hard_fraction, self.hard, self.views = hard_fraction, None, None
+        self.hard_fraction, self.hard = hard_fraction, None
         if hard_fraction > 0:
             if net.config.descriptor.turns == 1:
                 desc = descriptors(net, params, self.feats[:, None])
@@ -142,7 +142,6 @@ class FeaturePairs:
                 idx = np.flatnonzero(self.turns == k)
                 f, m = encode_set(net, params, scans.subset(idx), turn=k)
                 self.turned_feats[idx], self.turned_masks[idx] = f, m
-            self.views = (self.turns, self.turned_masks)
 
     def make(self, i, j, gp, gq, turned=None) -> dict[str, np.ndarray]:
         """A batch of the pairs ``i``, ``j`` ``[B]`` (``turned [B]``: scan i seen turned)."""
@@ -156,8 +155,9 @@ class FeaturePairs:
 
     def sample(self, rng: np.random.Generator, n: int):
         """``n`` pairs as :func:`sample_pairs` draws them from these scans."""
+        views = None if self.hard is None else (self.turns, self.turned_masks)
         return sample_pairs(
-            self.scans, self.masks, self.voxel, rng, n, self.hard, self.hard_fraction, self.views
+            self.scans, self.masks, self.voxel, rng, n, self.hard, self.hard_fraction, views
         )
 
     def batch(self, seed: int, step: int, size: int) -> dict[str, np.ndarray]:
