@@ -117,11 +117,17 @@ class RunRecord:
 
 
 def run_sequence(
-    recognizer: PlaceRecognizer, sequence, progress: bool = True, observers: tuple = ()
+    recognizer: PlaceRecognizer,
+    sequence,
+    progress: bool = True,
+    observers: tuple = (),
+    queries: np.ndarray | None = None,
 ) -> RunRecord:
     """Stream every scan of ``sequence`` through ``recognizer.process`` in order.
 
     Each of ``observers`` (callables) also sees every scan, e.g. to describe it for a baseline.
+    ``queries`` ``[N]`` bool: only these scans are searched (the others are only inserted, and
+    have no result), e.g. the queries with a revisit when only Recall is wanted.
     """
     results, load = [], np.zeros(len(sequence))
     closures = 0
@@ -130,11 +136,13 @@ def run_sequence(
         start = time.perf_counter()
         scan = sequence[i]
         load[i] = time.perf_counter() - start
-        result = recognizer.process(scan)
+        searched = queries is None or bool(queries[i])
+        result = recognizer.process(scan) if searched else recognizer.add(scan)
         for observe in observers:
             observe(scan)
-        closures += result.accepted
-        results.append(result)
+        if searched:
+            closures += result.accepted
+            results.append(result)
         if i % 10 == 0:
             bar.set_postfix(closures=closures, refresh=False)
     return RunRecord(sequence.name, results, recognizer.descriptors, load, recognizer.config)
@@ -219,26 +227,35 @@ def runtime_table(record: RunRecord) -> list[dict[str, Any]]:
 
 
 def compute_metrics(
-    record: RunRecord, positions_2d: np.ndarray, radius: float = metrics.RADIUS
+    record: RunRecord,
+    positions_2d: np.ndarray,
+    radius: float = metrics.RADIUS,
+    precision: bool = True,
 ) -> dict[str, Any]:
     """Recall@N, Recall@1%, PR figures for AD and this run's mode, the K ablation, and the
-    operating point (precision / recall of the accepted closures at the threshold)."""
+    operating point (precision / recall of the accepted closures at the threshold).
+
+    ``precision=False``: Recall and the K ablation only, for a run that searched only the
+    queries with a revisit (``run_sequence(queries=...)``), where precision means nothing."""
     cfg = record.recognizer
     s = record.stacked()
     q = s["queries"]
     kw = {"exclude": cfg.exclude, "radius": radius}
-    ad_scores = descriptor_similarity(s["distances"][:, 0])
+    ad_scores = descriptor_similarity(s["distances"][:, 0]) if precision else None
+    cf_scores = s["ranking_scores"][:, 0] if precision else None
     out: dict[str, Any] = {
         "ad": metrics.place_recognition_metrics(positions_2d, q, s["candidates"], ad_scores, **kw)
     }
     if cfg.mode != "ad":
         out[cfg.mode] = metrics.place_recognition_metrics(
-            positions_2d, q, s["ranking"], s["ranking_scores"][:, 0], **kw
+            positions_2d, q, s["ranking"], cf_scores, **kw
         )
         ks = sorted({*metrics.ABLATION_KS, cfg.k})
         out["k_ablation"] = metrics.k_ablation(
             positions_2d, q, s["candidates"], s["taus"], ks, **kw
         )
+    if not precision:
+        return out
     has = metrics.revisits(positions_2d, cfg.exclude, radius)[q]
     correct = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
     tp = int((s["accepted"] & correct).sum())
@@ -352,6 +369,21 @@ def check_inputs(config: EvalConfig, sequence) -> None:
         )
 
 
+def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
+    """The recognizer of a run: ``config``'s settings, ranking deep enough for Recall@25 and
+    Recall@1% of ``num_scans``."""
+    depth = max(metrics.RECALL_NS[-1], metrics.one_percent(num_scans), config.k)
+    return RecognizerConfig(
+        mode=config.mode,
+        k=config.k,
+        num_ranked=depth,
+        exclude=config.exclude,
+        threshold=config.threshold,
+        verify_turns=config.verify_turns,
+        describe_turns=config.describe_turns,
+    )
+
+
 # --- the whole run -----------------------------------------------------------------------------
 
 
@@ -370,16 +402,7 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
             sequence = Subsequence(sequence, config.stride, config.limit)
     check_inputs(config, sequence)
     net, params = load_model(config)
-    depth = max(metrics.RECALL_NS[-1], metrics.one_percent(len(sequence)), config.k)
-    rec_config = RecognizerConfig(
-        mode=config.mode,
-        k=config.k,
-        num_ranked=depth,
-        exclude=config.exclude,
-        threshold=config.threshold,
-        verify_turns=config.verify_turns,
-        describe_turns=config.describe_turns,
-    )
+    rec_config = recognizer_config(config, len(sequence))
     has_poses = sequence.positions_2d is not None
     baseline = ScanContextBaseline(config.exclude) if config.scan_context and has_poses else None
     recognizer = PlaceRecognizer(net, params, rec_config)

@@ -213,7 +213,7 @@ class PlaceRecognizer:
                 f"{self.model_config.name!r} already pools {pooled} turned views; use 1"
             )
         self._turns = max(pooled, config.verify_turns, config.describe_turns)
-        self._encode_turns = functools.partial(network.encode_turns, turns=self._turns)
+        self._insert_turns = max(pooled, config.describe_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
 
     def __len__(self) -> int:
@@ -230,22 +230,25 @@ class PlaceRecognizer:
             return np.zeros((0, self.model_config.descriptor.dim), np.float32)
         return np.asarray(self._store.data["desc"][: len(self)])
 
-    def embed(self, scan, timings: dict[str, float] | None = None):
+    def embed(self, scan, timings: dict[str, float] | None = None, turns: int | None = None):
         """Views ``[T, h, w, C]`` (view 0: the BEV feature of the scan as it is, then the scan
-        turned as :func:`~c2f_jax.descriptor.quarter_turns` lists, ``T`` the largest of the
-        descriptor's ``turns``, ``verify_turns`` and ``describe_turns``) and descriptor ``[D]``
-        of a scan (``Scan`` or ``[N, 3+]``)."""
+        turned as :func:`~c2f_jax.descriptor.quarter_turns` lists; ``T = turns``, by default
+        the largest of the descriptor's ``turns``, ``verify_turns`` and ``describe_turns``)
+        and descriptor ``[D]`` of a scan (``Scan`` or ``[N, 3+]``)."""
         timings = {} if timings is None else timings
+        turns = self._turns if turns is None else turns
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
         bev = _timed(timings, "voxelize", voxelize_scan, points, self.model_config.voxel, source)
-        views = _timed(timings, "encode", self._encode_turns, self.params, bev[None])
+        encode = functools.partial(self.network.encode_turns, turns=turns)
+        views = _timed(timings, "encode", encode, self.params, bev[None])
         desc = _timed(timings, "describe", self._describe, self.params, views)
         return views[0], desc[0]
 
     def add(self, scan) -> int:
-        """Insert a scan; returns its database index."""
-        views, desc = self.embed(scan)
+        """Insert a scan without searching; returns its database index. Encodes only the views
+        the descriptor needs (not the query views of ``verify_turns``)."""
+        views, desc = self.embed(scan, turns=self._insert_turns)
         return self._insert(views[0], desc, {})
 
     def query(self, scan, exclude: int | None = None) -> QueryResult:

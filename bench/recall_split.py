@@ -1,0 +1,123 @@
+"""Recall on the evaluation split, searching only the queries that have a revisit.
+
+Recall@N counts only queries with a true revisit in their database, so searching those alone
+(every other scan is only inserted) gives the same Recall@1 / @N / @1% and CF-K figures as
+``bench/run_all.py`` in a fraction of the time: for comparing weights and settings. It gives no
+precision-recall figures and no Scan Context; the README's tables come from ``run_all.py``.
+
+    python bench/recall_split.py --checkpoint DIR            # the shipped weights by default
+    python bench/recall_split.py --k 50 --sequences 00 07
+
+Prints Recall@1 / R@25 / R@1% of AD and Recall@1 / R@1% of CF per sequence and their means, and
+writes ``<out>/recall_split.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from c2f_jax import metrics
+from c2f_jax.config import TURNS
+from c2f_jax.evaluation import (
+    EvalConfig,
+    compute_metrics,
+    load_model,
+    load_sequence,
+    recognizer_config,
+    run_sequence,
+)
+from c2f_jax.paths import cache_dir
+from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
+from c2f_jax.report import jsonable
+
+SEQUENCES = ("00", "02", "05", "06", "07")
+
+
+def parse(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--checkpoint", default="small")
+    parser.add_argument("--sequences", nargs="+", default=list(SEQUENCES))
+    parser.add_argument("--stride", type=int, default=1)
+    parser.add_argument("--limit", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=0, help="simulator world seed")
+    parser.add_argument("--k", type=int, default=25)
+    parser.add_argument("--exclude", type=int, default=metrics.EXCLUDE)
+    parser.add_argument(
+        "--verify-turns", type=int, default=RecognizerConfig.verify_turns, choices=TURNS
+    )
+    parser.add_argument(
+        "--describe-turns", type=int, default=RecognizerConfig.describe_turns, choices=TURNS
+    )
+    parser.add_argument("--out", default=None, help="default: <cache>/recall_split")
+    parser.add_argument("--no-progress", dest="progress", action="store_false")
+    return parser.parse_args(argv)
+
+
+def sequence_recall(config: EvalConfig, sequence=None, progress: bool = True) -> dict:
+    """Recall figures of one sequence (``config`` as for ``evaluate``; ``sequence`` overrides
+    loading), searching only the scans with a revisit."""
+    config = config.resolved()
+    sequence = load_sequence(config) if sequence is None else sequence
+    if sequence.positions_2d is None:
+        raise ValueError(f"{sequence.name}: no poses, so no revisits to search")
+    net, params = load_model(config)
+    recognizer = PlaceRecognizer(net, params, recognizer_config(config, len(sequence)))
+    queries = metrics.revisits(sequence.positions_2d, config.exclude, config.radius)
+    start = time.perf_counter()
+    record = run_sequence(recognizer, sequence, progress, queries=queries)
+    out = compute_metrics(record, sequence.positions_2d, config.radius, precision=False)
+    out["scans"], out["wall_s"] = len(sequence), time.perf_counter() - start
+    return out
+
+
+def table(runs: dict[str, dict]) -> str:
+    """Markdown: AD R@1 / R@25 / R@1%, CF R@1 / R@1% per sequence and the mean, in %."""
+    cols = {
+        "AD R@1": lambda m: m["ad"]["recall_at_1"],
+        "AD R@25": lambda m: m["ad"]["recall_at_n"][25],
+        "AD R@1%": lambda m: m["ad"]["recall_at_1pct"],
+        "CF R@1": lambda m: m["cf"]["recall_at_1"],
+        "CF R@1%": lambda m: m["cf"]["recall_at_1pct"],
+    }
+    lines = ["| sequence | revisits | " + " | ".join(cols) + " |", "|---" * (len(cols) + 2) + "|"]
+    for name, m in runs.items():
+        cells = [f"{100 * get(m):.1f}" for get in cols.values()]
+        lines.append(f"| {name} | {m['ad']['num_revisits']} | " + " | ".join(cells) + " |")
+    means = [f"{100 * np.mean([get(m) for m in runs.values()]):.1f}" for get in cols.values()]
+    lines.append("| mean | | " + " | ".join(means) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    out = Path(args.out) if args.out else cache_dir() / "recall_split"
+    runs = {}
+    for seq in args.sequences:
+        config = EvalConfig(
+            dataset="sim",
+            sequence=seq,
+            stride=args.stride,
+            limit=args.limit,
+            seed=args.seed,
+            checkpoint=args.checkpoint,
+            k=args.k,
+            exclude=args.exclude,
+            verify_turns=args.verify_turns,
+            describe_turns=args.describe_turns,
+        )
+        runs[seq] = sequence_recall(config, progress=args.progress)
+        print(f"{seq}: {runs[seq]['scans']} scans in {runs[seq]['wall_s']:.0f} s", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recall_split.json").write_text(json.dumps(jsonable({"args": vars(args), "runs": runs})))
+    print(table(runs))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""bench/recall_split.py: searching only the revisit queries gives the full run's Recall."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from toyseq import ToySequence, tiny_network
+
+from c2f_jax import evaluation, metrics
+from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+import recall_split  # noqa: E402
+
+TURNED = {"verify_turns": 4, "describe_turns": 2}  # add() encodes fewer views than process()
+
+
+def test_searching_only_revisits_keeps_their_results():
+    seq = ToySequence()
+    net, params = tiny_network()
+    cfg = RecognizerConfig(mode="cf", k=4, num_ranked=8, exclude=10, **TURNED)
+    queries = metrics.revisits(seq.positions_2d, 10, metrics.RADIUS)
+    assert 0 < queries.sum() < len(seq)
+    full = evaluation.run_sequence(PlaceRecognizer(net, params, cfg), seq, progress=False)
+    part = evaluation.run_sequence(
+        PlaceRecognizer(net, params, cfg), seq, progress=False, queries=queries
+    )
+    assert [r.index for r in part.results] == list(np.flatnonzero(queries))
+    by_index = {r.index: r for r in full.results}
+    for r in part.results:
+        ref = by_index[r.index]
+        np.testing.assert_array_equal(r.candidates, ref.candidates)
+        np.testing.assert_array_equal(r.ranking, ref.ranking)
+        np.testing.assert_allclose(r.taus, ref.taus, rtol=1e-5)
+    np.testing.assert_allclose(part.descriptors, full.descriptors, rtol=1e-5, atol=1e-6)
+
+
+def test_recall_equals_the_full_evaluation(tmp_path):
+    seq = ToySequence()
+    config = evaluation.EvalConfig(
+        checkpoint="random",
+        model="tiny",
+        exclude=10,
+        k=4,
+        out=str(tmp_path),
+        progress=False,
+        plots=False,
+        scan_context=False,
+        **TURNED,
+    )
+    with pytest.warns(UserWarning, match="untrained"):
+        _, full = evaluation.evaluate(config, sequence=seq)
+        fast = recall_split.sequence_recall(config, sequence=seq, progress=False)
+    for mode in ("ad", "cf"):
+        for key in ("num_revisits", "recall_at_n", "recall_at_1", "recall_at_1pct"):
+            assert fast[mode][key] == full["metrics"][mode][key], (mode, key)
+        assert "f1_max" not in fast[mode]
+    ablation = full["metrics"]["k_ablation"]
+    assert fast["k_ablation"].keys() == ablation.keys()
+    np.testing.assert_array_equal(list(fast["k_ablation"].values()), list(ablation.values()))
+    assert "operating_point" not in fast
+    assert "| mean |" in recall_split.table({"toy": fast})
