@@ -51,6 +51,12 @@ flags.DEFINE_integer(
     "as it is and turned by 180 degrees (2) or by every quarter turn (4). Default: "
     "RecognizerConfig's (1).",
 )
+flags.DEFINE_integer(
+    "union_turns",
+    None,
+    "cf: also verify the top k of the descriptor summed over this many turned views (2 or 4; "
+    "up to 2k pairs). Default: RecognizerConfig's (1: off).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

@@ -55,6 +55,9 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--describe-turns", type=int, default=RecognizerConfig.describe_turns, choices=TURNS
     )
+    parser.add_argument(
+        "--union-turns", type=int, default=RecognizerConfig.union_turns, choices=TURNS
+    )
     parser.add_argument("--out", default=None, help="default: <cache>/recall_split")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
     return parser.parse_args(argv)
@@ -111,6 +114,7 @@ def main(argv=None) -> None:
             exclude=args.exclude,
             verify_turns=args.verify_turns,
             describe_turns=args.describe_turns,
+            union_turns=args.union_turns,
         )
         runs[seq] = sequence_recall(config, progress=args.progress)
         print(f"{seq}: {runs[seq]['scans']} scans in {runs[seq]['wall_s']:.0f} s", flush=True)

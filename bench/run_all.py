@@ -101,6 +101,13 @@ def parse() -> argparse.Namespace:
         choices=TURNS,
         help="views whose descriptors are summed into each scan's (1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
     )
+    parser.add_argument(
+        "--union-turns",
+        type=int,
+        default=RecognizerConfig.union_turns,
+        choices=TURNS,
+        help="also verify the top K of the descriptor summed over this many turned views (1: off)",
+    )
     args = parser.parse_args()
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
     args.stride = args.stride or (10 if args.quick else 1)
@@ -143,6 +150,7 @@ def run_key(args, checkpoint: str, model: str | None, sequence: str) -> dict[str
         "scan_context": args.scan_context,
         "verify_turns": args.verify_turns,
         "describe_turns": args.describe_turns,
+        "union_turns": args.union_turns,
         "model": model,
         "weights": weights_fingerprint(checkpoint),
     }
@@ -193,6 +201,7 @@ def eval_config(args, checkpoint, model, sequence: str, **changes) -> EvalConfig
         scan_context=args.scan_context,
         verify_turns=args.verify_turns,
         describe_turns=args.describe_turns,
+        union_turns=args.union_turns,
     )
     return dataclasses.replace(base, **changes)
 

@@ -52,7 +52,8 @@ class EvalConfig:
     ``sequence``: default per dataset (:data:`DEFAULT_SEQUENCE`; ``folder``: the root itself).
     ``scan_context``: also run the Scan Context baseline (needs poses) for the table.
     ``verify_turns``: views of the query the overlap head verifies; ``describe_turns``: views
-    whose descriptors are summed into each scan's descriptor (see
+    whose descriptors are summed into each scan's descriptor; ``union_turns``: also verify the
+    top ``k`` of the descriptor summed over that many views (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for both).
     """
 
@@ -71,6 +72,7 @@ class EvalConfig:
     threshold: float = 0.5
     verify_turns: int = RecognizerConfig.verify_turns
     describe_turns: int = RecognizerConfig.describe_turns
+    union_turns: int = RecognizerConfig.union_turns
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -381,6 +383,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         threshold=config.threshold,
         verify_turns=config.verify_turns,
         describe_turns=config.describe_turns,
+        union_turns=config.union_turns,
     )
 
 

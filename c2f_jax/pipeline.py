@@ -42,7 +42,11 @@ class RecognizerConfig:
     ``describe_turns``: the descriptor of every scan is the normalized sum of the descriptors of
     the scan as it is and turned by 180 degrees (2), by every quarter turn (4), or of the scan
     alone (1, the paper); see :meth:`~c2f_jax.model.Network.apply_describe_turned`. It shares
-    the encoder passes of ``verify_turns`` (the larger of the two is run)."""
+    the encoder passes of ``verify_turns`` (the larger of the two is run).
+    ``union_turns`` (``cf``; 1: off, the paper): every scan also keeps the descriptor summed over
+    that many turned views, and the query verifies the top ``k`` of both descriptors (the
+    second list without the scans already in the first), so up to ``2 k`` pairs. ``candidates``,
+    ``distances`` and ``taus`` of a result stay those of the first descriptor."""
 
     mode: str = "cf"
     k: int = 25
@@ -54,6 +58,7 @@ class RecognizerConfig:
     storage: str = "float32"
     verify_turns: int = 4
     describe_turns: int = 1
+    union_turns: int = 1
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -62,7 +67,7 @@ class RecognizerConfig:
             raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
         if self.initial_capacity < 1:
             raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
-        for name in ("verify_turns", "describe_turns"):
+        for name in ("verify_turns", "describe_turns", "union_turns"):
             if getattr(self, name) not in TURNS:
                 raise ValueError(f"{name} must be one of {TURNS}, got {getattr(self, name)}")
         if self.storage not in STORAGE_FORMATS:
@@ -212,9 +217,15 @@ class PlaceRecognizer:
                 f"describe_turns={config.describe_turns}: the descriptor of config "
                 f"{self.model_config.name!r} already pools {pooled} turned views; use 1"
             )
-        self._turns = max(pooled, config.verify_turns, config.describe_turns)
-        self._insert_turns = max(pooled, config.describe_turns)
+        if config.union_turns > 1 and (pooled > 1 or config.mode != "cf"):
+            raise ValueError(
+                f"union_turns={config.union_turns} needs mode 'cf' and a descriptor config "
+                f"without pooled turns (mode {config.mode!r}, turns {pooled})"
+            )
+        self._insert_turns = max(pooled, config.describe_turns, config.union_turns)
+        self._turns = max(self._insert_turns, config.verify_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
+        self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
 
     def __len__(self) -> int:
         return self._store.size
@@ -245,33 +256,42 @@ class PlaceRecognizer:
         desc = _timed(timings, "describe", self._describe, self.params, views)
         return views[0], desc[0]
 
+    def _embed(self, scan, timings: dict[str, float], turns: int | None = None):
+        """:meth:`embed` + the database keys ``{"desc": [D]}`` (+ ``"union": [D]``)."""
+        views, desc = self.embed(scan, timings, turns)
+        keys = {"desc": desc}
+        if self.config.union_turns > 1:
+            union = _timed(timings, "describe", self._describe_union, self.params, views[None])
+            keys["union"] = union[0]
+        return views, keys
+
     def add(self, scan) -> int:
         """Insert a scan without searching; returns its database index. Encodes only the views
         the descriptor needs (not the query views of ``verify_turns``)."""
-        views, desc = self.embed(scan, turns=self._insert_turns)
-        return self._insert(views[0], desc, {})
+        views, keys = self._embed(scan, {}, self._insert_turns)
+        return self._insert(views[0], keys, {})
 
     def query(self, scan, exclude: int | None = None) -> QueryResult:
         """Search the database without inserting (``exclude`` newest scans skipped)."""
         timings: dict[str, float] = {}
-        views, desc = self.embed(scan, timings)
+        views, keys = self._embed(scan, timings)
         exclude = self.config.exclude if exclude is None else exclude
-        return self._search(views, desc, len(self), len(self) - exclude, timings)
+        return self._search(views, keys, len(self), len(self) - exclude, timings)
 
     def process(self, scan) -> QueryResult:
         """Online step: query the scan against ``[0, len - exclude)``, then insert it."""
         timings: dict[str, float] = {}
-        views, desc = self.embed(scan, timings)
+        views, keys = self._embed(scan, timings)
         index = len(self)
-        result = self._search(views, desc, index, index - self.config.exclude, timings)
-        self._insert(views[0], desc, timings)
+        result = self._search(views, keys, index, index - self.config.exclude, timings)
+        self._insert(views[0], keys, timings)
         return result
 
-    def _insert(self, feat, desc, timings) -> int:
+    def _insert(self, feat, keys, timings) -> int:
         entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
-        return self._store.append({"desc": desc, "entry": entry})
+        return self._store.append({**keys, "entry": entry})
 
-    def _search(self, views, desc, index: int, num_database: int, timings) -> QueryResult:
+    def _search(self, views, keys, index: int, num_database: int, timings) -> QueryResult:
         cfg = self.config
         feat = views[:: self._turns // cfg.verify_turns]
         num_database = max(0, num_database)
@@ -282,17 +302,30 @@ class PlaceRecognizer:
             )
         db = self._store.data
         idx, dist = _timed(
-            timings, "select", self._select, desc, db["desc"], num_database, cfg.depth
+            timings, "select", self._select, keys["desc"], db["desc"], num_database, cfg.depth
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
         taus = np.full(len(idx), np.nan)
         if cfg.mode == "ad":
             ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
         elif cfg.mode == "cf":
-            taus[: cfg.k] = self._verify(feat, idx[: cfg.k], cfg.k, timings)
-            order = np.argsort(-np.nan_to_num(taus[: cfg.k], nan=-np.inf), kind="stable")
-            ranking = np.concatenate([idx[: cfg.k][order], idx[cfg.k :]])
-            scores = np.concatenate([taus[: cfg.k][order], np.full(len(idx) - cfg.k, np.nan)])
+            pool = idx[: cfg.k]
+            if "union" in keys:
+                extra = _timed(
+                    timings, "select", self._select, keys["union"], db["union"], num_database, cfg.k
+                )[0]
+                extra = np.asarray(extra)
+                extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
+                pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
+            pool_taus = self._verify(feat, pool, len(pool), timings)
+            taus[: cfg.k] = pool_taus[: cfg.k]
+            order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
+            order = order[pool[order] >= 0]
+            rest = idx[cfg.k :][(idx[cfg.k :] >= 0) & ~np.isin(idx[cfg.k :], pool)]
+            pad = max(0, len(idx) - len(order) - len(rest))
+            ranking = np.concatenate([pool[order], rest, np.full(pad, -1)])[: len(idx)]
+            scores = np.concatenate([pool_taus[order], np.full(len(rest) + pad, np.nan)])
+            scores = scores[: len(idx)]
         else:
             all_taus = self._verify(feat, np.arange(num_database), cfg.chunk, timings)
             taus = np.where(idx >= 0, all_taus[np.maximum(idx, 0)], np.nan)
@@ -301,7 +334,8 @@ class PlaceRecognizer:
             ranking = np.concatenate([order, np.full(pad, -1)])
             scores = np.concatenate([all_taus[order], np.full(pad, np.nan)])
         accepted = bool(ranking[0] >= 0 and scores[0] >= cfg.threshold)
-        verified = {"ad": 0, "cf": cfg.k, "exhaustive": num_database}[cfg.mode]
+        pairs = cfg.k * (2 if cfg.union_turns > 1 else 1)
+        verified = {"ad": 0, "cf": pairs, "exhaustive": num_database}[cfg.mode]
         return QueryResult(
             index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified
         )

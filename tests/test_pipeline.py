@@ -233,3 +233,45 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
         descriptor(points, describe_turns), descriptor(turned, describe_turns), atol=1e-5
     )
     assert not np.allclose(descriptor(points, 1), descriptor(turned, 1), atol=1e-3)
+
+
+def test_union_verifies_the_top_k_of_both_descriptors():
+    net, params = tiny_network()
+    k = 3
+    cfg = RecognizerConfig(
+        mode="cf", k=k, num_ranked=6, exclude=EXCLUDE, verify_turns=1, union_turns=2
+    )
+    rec = PlaceRecognizer(net, params, cfg)
+    scans = toy()[1]
+    results = [rec.process(scan) for scan in scans]
+    bev = np.stack([voxelize_scan(s.points, net.config.voxel) for s in scans])
+    views = net.encode_turns(params, bev, 2)
+    plain = np.asarray(net.describe_turned(params, views, 1))
+    summed = np.asarray(net.describe_turned(params, views, 2))
+    feats = np.asarray(views[:, 0])
+    checked = widened = 0
+    for i, r in enumerate(results):
+        n = i - EXCLUDE
+        if n < 2 * k:
+            continue
+        first, second = (
+            np.argsort(np.linalg.norm(d[:n] - d[i], axis=1), kind="stable")[:k]
+            for d in (plain, summed)
+        )
+        assert list(r.candidates[:k]) == list(first)
+        union = list(dict.fromkeys([*first, *second]))
+        tau = np.asarray(net.verify(params, feats[i], feats[union])[0])
+        assert r.num_verified == 2 * k
+        assert set(r.ranking[: len(union)]) == set(union)
+        np.testing.assert_allclose(r.ranking_scores[: len(union)], np.sort(tau)[::-1], atol=1e-4)
+        ranked = r.ranking[r.ranking >= 0]
+        assert len(r.ranking) == cfg.depth and len(set(ranked)) == len(ranked)
+        checked += 1
+        widened += len(union) > k
+    assert checked > 10 and widened > 5
+
+
+def test_union_needs_cf():
+    net, params = tiny_network()
+    with pytest.raises(ValueError, match="union_turns"):
+        PlaceRecognizer(net, params, RecognizerConfig(mode="ad", union_turns=2))
