@@ -20,6 +20,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         scan_context=True,
         verify_turns=2,
         describe_turns=2,
+        union_turns=1,
         out=tmp_path,
     )
     return argparse.Namespace(**{**base, **changes})
@@ -55,6 +56,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"scan_context": False},
         {"verify_turns": 1},
         {"describe_turns": 1},
+        {"union_turns": 4},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
