@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from run_all import TURN_OPTIONS, add_turn_options
 
 from c2f_jax import metrics
-from c2f_jax.config import TURNS
 from c2f_jax.evaluation import (
     EvalConfig,
     compute_metrics,
@@ -32,10 +32,11 @@ from c2f_jax.evaluation import (
     run_sequence,
 )
 from c2f_jax.paths import cache_dir
-from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
+from c2f_jax.pipeline import PlaceRecognizer
 from c2f_jax.report import jsonable
 
 SEQUENCES = ("00", "02", "05", "06", "07")
+EVAL_FIELDS = ("stride", "limit", "seed", "checkpoint", "k", "exclude", *TURN_OPTIONS)
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -49,15 +50,7 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="simulator world seed")
     parser.add_argument("--k", type=int, default=25)
     parser.add_argument("--exclude", type=int, default=metrics.EXCLUDE)
-    parser.add_argument(
-        "--verify-turns", type=int, default=RecognizerConfig.verify_turns, choices=TURNS
-    )
-    parser.add_argument(
-        "--describe-turns", type=int, default=RecognizerConfig.describe_turns, choices=TURNS
-    )
-    parser.add_argument(
-        "--union-turns", type=int, default=RecognizerConfig.union_turns, choices=TURNS
-    )
+    add_turn_options(parser)
     parser.add_argument("--out", default=None, help="default: <cache>/recall_split")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
     return parser.parse_args(argv)
@@ -103,19 +96,8 @@ def main(argv=None) -> None:
     out = Path(args.out) if args.out else cache_dir() / "recall_split"
     runs = {}
     for seq in args.sequences:
-        config = EvalConfig(
-            dataset="sim",
-            sequence=seq,
-            stride=args.stride,
-            limit=args.limit,
-            seed=args.seed,
-            checkpoint=args.checkpoint,
-            k=args.k,
-            exclude=args.exclude,
-            verify_turns=args.verify_turns,
-            describe_turns=args.describe_turns,
-            union_turns=args.union_turns,
-        )
+        given = {name: getattr(args, name) for name in EVAL_FIELDS}
+        config = EvalConfig(dataset="sim", sequence=seq, **given)
         runs[seq] = sequence_recall(config, progress=args.progress)
         print(f"{seq}: {runs[seq]['scans']} scans in {runs[seq]['wall_s']:.0f} s", flush=True)
     out.mkdir(parents=True, exist_ok=True)

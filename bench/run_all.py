@@ -55,6 +55,24 @@ MODULES = (
 )
 
 
+TURN_OPTIONS = {
+    "verify_turns": "query views the overlap head verifies (1: the paper; 2: also turned 180 deg; "
+    "4: every quarter turn)",
+    "describe_turns": "views whose descriptors are summed into each scan's (1: the paper; 2: also "
+    "turned 180 deg; 4: every quarter turn)",
+    "union_turns": "also verify the top K of the descriptor summed over this many turned views "
+    "(1: off)",
+}
+
+
+def add_turn_options(parser: argparse.ArgumentParser) -> None:
+    """``--verify-turns``, ``--describe-turns``, ``--union-turns`` (RecognizerConfig's defaults)."""
+    for name, text in TURN_OPTIONS.items():
+        flag = "--" + name.replace("_", "-")
+        default = getattr(RecognizerConfig, name)
+        parser.add_argument(flag, type=int, default=default, choices=TURNS, help=text)
+
+
 def parse() -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -87,27 +105,7 @@ def parse() -> argparse.Namespace:
     )
     parser.add_argument("--out", default=None, help="default: <cache>/run_all")
     parser.add_argument("--no-scan-context", dest="scan_context", action="store_false")
-    parser.add_argument(
-        "--verify-turns",
-        type=int,
-        default=RecognizerConfig.verify_turns,
-        choices=TURNS,
-        help="query views the overlap head verifies (1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
-    )
-    parser.add_argument(
-        "--describe-turns",
-        type=int,
-        default=RecognizerConfig.describe_turns,
-        choices=TURNS,
-        help="views whose descriptors are summed into each scan's (1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
-    )
-    parser.add_argument(
-        "--union-turns",
-        type=int,
-        default=RecognizerConfig.union_turns,
-        choices=TURNS,
-        help="also verify the top K of the descriptor summed over this many turned views (1: off)",
-    )
+    add_turn_options(parser)
     args = parser.parse_args()
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
     args.stride = args.stride or (10 if args.quick else 1)
