@@ -54,7 +54,7 @@ class EvalConfig:
     ``verify_turns``: views of the query the overlap head verifies; ``describe_turns``: views
     whose descriptors are summed into each scan's descriptor; ``union_turns``: also verify the
     top ``k`` of the descriptor summed over that many views (see
-    :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for both).
+    :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for each).
     """
 
     dataset: str = "sim"

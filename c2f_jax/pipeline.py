@@ -244,7 +244,7 @@ class PlaceRecognizer:
     def embed(self, scan, timings: dict[str, float] | None = None, turns: int | None = None):
         """Views ``[T, h, w, C]`` (view 0: the BEV feature of the scan as it is, then the scan
         turned as :func:`~c2f_jax.descriptor.quarter_turns` lists; ``T = turns``, by default
-        the largest of the descriptor's ``turns``, ``verify_turns`` and ``describe_turns``)
+        the largest of the descriptor's ``turns`` and the config's ``*_turns``)
         and descriptor ``[D]`` of a scan (``Scan`` or ``[N, 3+]``)."""
         timings = {} if timings is None else timings
         turns = self._turns if turns is None else turns
