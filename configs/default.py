@@ -22,6 +22,8 @@ SESSION2_TRAIN_SOURCES = ",".join(
     ["sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002"]
     + [f"sim:{seq}:{1010 + i}" for i, seq in enumerate(("01", "03", "04", "09", "10"))]
 )
+# six more procedural routes (street grids: crossings and revisits both ways), seventh session
+MORE_PROCEDURAL_SOURCES = ",".join(f"sim:proc{seed}:{seed}" for seed in range(1003, 1009))
 VAL_SOURCES = "sim:proc1900:1900,sim:10+revisit:1910"
 
 

@@ -5,8 +5,8 @@
 Stage 1 (encoder + overlap head, similarity attention), stage 2 (range-encoded descriptor on
 frozen features), stage 3 (overlap head re-fitted on the final encoder), on the procedural
 routes and the three-pass ``+revisit`` KITTI drives. Each stage exports its best weights to
-c2f_jax/pretrained/small/ when it ends. The shipped weights are this recipe's stage 2 run on
-the second session's encoder and head (``--config.stages=2 --config.init_from=...``); see
+c2f_jax/pretrained/small/ when it ends. The shipped weights were made stage by stage from the
+second session's encoder (``--config.stages=2`` or ``3`` with ``--config.init_from=...``); see
 c2f_jax/pretrained/small/TRAINING.md for the commands, wall times and curves.
 """
 
@@ -18,6 +18,7 @@ def get_config():
     c.model = "small"
     c.export_dir = "pretrained:small"
     c.stages = "1,2,3"
+    c.data.train = f"{default.TRAIN_SOURCES},{default.MORE_PROCEDURAL_SOURCES}"
     c.data.val = "sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910"
     c.data.val_stride = 5  # 1921 scans, 788 revisit queries
     c.augment.yaw_prob = 0.3  # the overlap head learns far faster on mostly native orientations
