@@ -115,6 +115,13 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage3.reinit = True  # start the head from a fresh init (its features changed)
     c.stage3.hard_fraction = 0.0  # share of pairs with a descriptor confusion (head.py)
     c.stage3.hard_pool = 25  # confusions per scan: its nearest descriptors of other places
+    # listwise loss on the choice among each revisit query's candidates (training/ranking.py)
+    c.stage3.rank_weight = 0.0
+    c.stage3.rank_temperature = 0.05
+    c.stage3.rank_queries = 2  # lists per step
+    c.stage3.rank_candidates = 12  # of each list's rank_pool, drawn at random with a positive
+    c.stage3.rank_pool = 25
+    c.stage3.rank_val_queries = 150
     c.stage3.val_pairs = 96
     c.stage3.log_every = 10
     c.stage3.eval_every = 200

@@ -82,6 +82,20 @@ def test_stage2_can_train_the_encoder_and_stage3_refits_the_head(tmp_path, in_ba
     )
 
 
+def test_stage3_with_the_ranking_term_selects_by_choice_recall(tmp_path):
+    c = _tiny(tmp_path)
+    c.stages = "3"
+    c.data.train = "synthetic:3:120"
+    c.stage3.val_pairs = 8
+    c.stage3.rank_weight = 1.0
+    c.stage3.rank_pool, c.stage3.rank_candidates, c.stage3.rank_val_queries = 4, 3, 5
+    results = loop.train_and_evaluate(c, tmp_path / "run")
+    assert results["stage3"]["best_step"] == 2
+    rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
+    val = [r for r in rows if r["stage"] == 3 and "val_choice_r1" in r]
+    assert val and 0.0 <= val[-1]["val_choice_r1"] <= 1.0 and "val_auc" in val[-1]
+
+
 def test_config_mismatch_is_a_clear_error(tmp_path):
     c = tiny_config.get_config()
     loop.record_config(c, tmp_path)

@@ -31,6 +31,7 @@ from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
 from c2f_jax.training.evaluate import bev_descriptors, descriptors, padded_map
 from c2f_jax.training.metrics_log import MetricsLog
+from c2f_jax.training.ranking import RankingData, candidate_lists, choice_recall
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose, yaw_matrix
 
 
@@ -128,13 +129,9 @@ class FeaturePairs:
     ):
         self.scans, self.voxel = scans, net.config.voxel
         self.feats, self.masks = encode_set(net, params, scans)
-        self.hard_fraction, self.hard = hard_fraction, None
+        self.hard_fraction, self.hard, self._desc = hard_fraction, None, None
         if hard_fraction > 0:
-            if net.config.descriptor.turns == 1:
-                desc = descriptors(net, params, self.feats[:, None])
-            else:
-                desc = bev_descriptors(net, params, scans)
-            self.hard = hard_partners(desc, scans, hard_pool)
+            self.hard = hard_partners(self.descriptors(net, params), scans, hard_pool)
             self.turns = step_rng(seed, 106, 0).integers(1, 4, len(scans))
             self.turned_feats = np.empty_like(self.feats)
             self.turned_masks = np.empty_like(self.masks)
@@ -142,6 +139,15 @@ class FeaturePairs:
                 idx = np.flatnonzero(self.turns == k)
                 f, m = encode_set(net, params, scans.subset(idx), turn=k)
                 self.turned_feats[idx], self.turned_masks[idx] = f, m
+
+    def descriptors(self, net: Network, params) -> np.ndarray:
+        """``[N, D]`` descriptors of the scans as the pipeline makes them (computed once)."""
+        if self._desc is None:
+            if net.config.descriptor.turns == 1:
+                self._desc = descriptors(net, params, self.feats[:, None])
+            else:
+                self._desc = bev_descriptors(net, params, self.scans)
+        return self._desc
 
     def make(self, i, j, gp, gq, turned=None) -> dict[str, np.ndarray]:
         """A batch of the pairs ``i``, ``j`` ``[B]`` (``turned [B]``: scan i seen turned)."""
@@ -215,22 +221,57 @@ def run_stage3(
     data = FeaturePairs(net, params, train, seed=config.seed, **hard)
     val_data = FeaturePairs(net, params, val, seed=config.seed + 1, **hard)
     fixed = val_data.sample(step_rng(config.seed, 105, 0), c.val_pairs)
+    next_batch = lambda s: data.batch(config.seed, s, c.batch_size)  # noqa: E731
+    validate = lambda st: tau_separation(net, st["params"], val_data, fixed)  # noqa: E731
+    rank_weight, best_key = c.get("rank_weight", 0.0), "auc"
+    if rank_weight:
+        next_batch, validate = _with_ranking(
+            config, net, params, (train, data), (val, val_data), next_batch, validate
+        )
+        best_key = "choice_r1"
+    step = steps.make_stage1_step(
+        net,
+        tx,
+        False,
+        c.pair_weight,
+        steps.STAGE_TRAINABLE[3],
+        rank_weight,
+        c.get("rank_temperature", 0.05),
+    )
     with ckpt_lib.Checkpointer(workdir / "stage3", max_to_keep=c.keep) as ckpt:
         abstract = loop._abstract(fresh)
         state = loop._restore_or_init(ckpt, fresh)
         state = loop._fit(
-            3,
-            c,
-            state,
-            steps.make_stage1_step(net, tx, False, c.pair_weight, steps.STAGE_TRAINABLE[3]),
-            lambda s: data.batch(config.seed, s, c.batch_size),
-            lambda st: tau_separation(net, st["params"], val_data, fixed),
-            "auc",
-            ckpt,
-            log,
-            workdir,
-            c.batch_size,
+            3, c, state, step, next_batch, validate, best_key, ckpt, log, workdir, c.batch_size
         )
-        best, summary = loop._stage_result(ckpt, abstract, 3, "auc", tic)
+        best, summary = loop._stage_result(ckpt, abstract, 3, best_key, tic)
     loop._export(config, model, best, summary)
     return best, summary
+
+
+def _with_ranking(config, net, params, train, val, next_batch, validate):
+    """Stage-3 batches and validation with the listwise term (``stage3.rank_weight``): each
+    batch gains ``"rank"``, validation ``choice_r1`` (:func:`~c2f_jax.training.ranking.choice_recall`
+    on ``stage3.rank_val_queries`` validation queries, the selection metric)."""
+    c = config.stage3
+    (scans, pairs), (val_scans, val_pairs) = train, val
+    lists = candidate_lists(pairs.descriptors(net, params), scans, c.rank_pool, inject=True)
+    rank = RankingData(net, params, scans, pairs.feats, lists)
+    val_lists = candidate_lists(val_pairs.descriptors(net, params), val_scans, c.rank_pool)
+    val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists)
+    rows = step_rng(config.seed, 108, 0).permutation(len(val_rank))[: c.rank_val_queries]
+    print(
+        f"stage 3 ranking: {len(rank)} training lists ({int(lists.injected.sum())} with the "
+        f"nearest scan put in), {len(rows)} of {len(val_rank)} validation queries"
+    )
+
+    def ranked_batch(s: int) -> dict:
+        return {
+            **next_batch(s),
+            "rank": rank.batch(config.seed, s, c.rank_queries, c.rank_candidates),
+        }
+
+    def ranked_validate(state) -> dict:
+        return {**validate(state), "choice_r1": choice_recall(net, state["params"], val_rank, rows)}
+
+    return ranked_batch, ranked_validate

@@ -126,3 +126,16 @@ def pair_score_bce(
     target = overlap_score(gt_p.astype(jnp.float32), gt_q.astype(jnp.float32), mask_p, mask_q)
     tau = jnp.clip(tau, 1e-6, 1.0 - 1e-6)
     return -jnp.mean(target * jnp.log(tau) + (1.0 - target) * jnp.log(1.0 - tau))
+
+
+def listwise_softmax(
+    scores: jax.Array, positive: jax.Array, temperature: float = 0.05
+) -> jax.Array:
+    """Cross-entropy of a softmax over each list's ``scores`` ``[B, K]`` towards its positives.
+
+    ``-log(sum_pos exp(s / T) / sum_all exp(s / T))``, averaged over the lists; a list must hold
+    at least one positive (``positive [B, K]`` bool). Zero when the positives take all the mass.
+    """
+    logits = scores.astype(jnp.float32) / temperature
+    on_positive = jnp.where(positive, logits, -jnp.inf)
+    return jnp.mean(jax.nn.logsumexp(logits, axis=-1) - jax.nn.logsumexp(on_positive, axis=-1))

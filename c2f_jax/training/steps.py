@@ -18,6 +18,7 @@ from c2f_jax.overlap import overlap_score
 from c2f_jax.training.losses import (
     in_batch_lazy_triplet,
     lazy_triplet,
+    listwise_softmax,
     pair_score_bce,
     weighted_bce,
 )
@@ -107,21 +108,42 @@ def overlap_loss(
     return loss, (lp, lq)
 
 
+def ranking_loss(net: Network, params: dict, batch: dict, temperature: float) -> jax.Array:
+    """Listwise loss of the candidates' taus, each the best over the query's turned views.
+
+    ``batch``: ``query_views [B, T, h, w, C]``, ``cand_feats [B, K, h, w, C]``, ``positive
+    [B, K]`` (see :class:`~c2f_jax.training.ranking.RankingData`)."""
+    tau = jax.vmap(lambda v, c: net.apply_verify_turned(params, v, c)[0])(
+        batch["query_views"], batch["cand_feats"]
+    )
+    return listwise_softmax(tau, batch["positive"], temperature)
+
+
 def make_stage1_step(
     net: Network,
     tx: optax.GradientTransformation,
     per_sample: bool = False,
     pair_weight: float = 0.0,
     trainable: tuple[str, ...] = STAGE_TRAINABLE[1],
+    rank_weight: float = 0.0,
+    rank_temperature: float = 0.05,
 ):
     """The overlap step: stage 1 on BEV pairs, or with ``trainable=("overlap",)`` the head alone
-    on feature pairs (stage 3)."""
+    on feature pairs (stage 3). With ``rank_weight``, ``batch["rank"]`` adds that much of
+    :func:`ranking_loss`."""
 
     @functools.partial(jax.jit, donate_argnums=0)
     def step(state: dict, batch: dict):
         def loss_fn(train):
             _, frozen = _split(state["params"], trainable)
-            return overlap_loss(net, {**frozen, **train}, batch, per_sample, pair_weight)
+            params = {**frozen, **train}
+            pairs = {k: v for k, v in batch.items() if k != "rank"}
+            loss, aux = overlap_loss(net, params, pairs, per_sample, pair_weight)
+            if rank_weight:
+                loss = loss + rank_weight * ranking_loss(
+                    net, params, batch["rank"], rank_temperature
+                )
+            return loss, aux
 
         train, _ = _split(state["params"], trainable)
         (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(train)

@@ -1,0 +1,136 @@
+"""Stage-3 option: train the overlap head's choice among the descriptor's candidates.
+
+Coarse-to-fine keeps, of a query's ``K`` nearest descriptors, the candidate of highest tau (each
+candidate's best over the query's quarter turns, ``RecognizerConfig.verify_turns = 4``). The
+per-cell and pair losses train tau one pair at a time; ``stage3.rank_weight`` adds a listwise
+loss on that choice (:func:`~c2f_jax.training.losses.listwise_softmax`): for revisit queries of
+the training split, the taus of a subset of their candidates, as the pipeline computes them,
+are pushed to rank the candidates within 10 m above the others.
+
+Candidate lists follow the evaluation protocol (:func:`candidate_lists`): the database of a
+query is its own sequence up to ``exclude_frames`` source frames earlier.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from c2f_jax import metrics
+from c2f_jax.model import Network
+from c2f_jax.training.cache import ScanSet
+from c2f_jax.training.data import step_rng
+
+TURNS = 4
+
+
+class CandidateLists(NamedTuple):
+    """Per revisit query: its ``K`` nearest descriptors and which of them are the same place."""
+
+    queries: np.ndarray  # [Q] scan index
+    candidates: np.ndarray  # [Q, K] scan index, descriptor order
+    positive: np.ndarray  # [Q, K] bool, within the radius of the query
+    injected: np.ndarray  # [Q] bool: the last candidate is the nearest scan, put in by hand
+
+
+def candidate_lists(
+    desc: np.ndarray,
+    scans: ScanSet,
+    k: int = 25,
+    exclude_frames: int = metrics.EXCLUDE,
+    radius: float = metrics.RADIUS,
+    inject: bool = False,
+) -> CandidateLists:
+    """The candidate lists of every revisit query of ``scans`` (descriptors ``desc [N, D]``).
+
+    With ``inject``, a list with no candidate within ``radius`` gets the nearest database scan
+    in its last place, and lists whose candidates are all positive are dropped: the lists that
+    teach the choice. Without it, every revisit query is kept as the pipeline would see it.
+    """
+    queries, cands, pos, injected = [], [], [], []
+    for s in np.unique(scans.seq):
+        idx = np.flatnonzero(scans.seq == s)
+        xy = scans.positions[idx][:, :2]
+        stride = max(1, int(np.median(np.diff(scans.frames[idx])))) if len(idx) > 1 else 1
+        ex = max(1, exclude_frames // stride)
+        for q in np.flatnonzero(metrics.revisits(xy, exclude=ex, radius=radius)):
+            near = np.linalg.norm(xy[: q - ex] - xy[q], axis=1)
+            top = np.argsort(np.sum((desc[idx[: q - ex]] - desc[idx[q]]) ** 2, axis=1))[:k]
+            ok = near[top] < radius
+            added = False
+            if inject:
+                if not ok.any():
+                    top[-1], ok[-1], added = int(np.argmin(near)), True, True
+                if ok.all():
+                    continue
+            if len(top) < k:
+                continue
+            queries.append(idx[q])
+            cands.append(idx[top])
+            pos.append(ok)
+            injected.append(added)
+    if not queries:
+        raise ValueError(
+            f"no revisit query with a {k}-candidate list in {len(scans)} scans of "
+            f"{', '.join(scans.names)}; ranking needs sources that revisit places"
+        )
+    return CandidateLists(
+        np.array(queries), np.stack(cands), np.stack(pos), np.array(injected, bool)
+    )
+
+
+def choose_subset(
+    positive: np.ndarray, size: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """``size`` columns of one list (``positive [K]``) drawn at random, at least one positive:
+    ``(columns [size], positive [size])``."""
+    cols = rng.permutation(len(positive))[:size]
+    if not positive[cols].any():
+        cols[-1] = rng.choice(np.flatnonzero(positive))
+    return cols, positive[cols]
+
+
+class RankingData:
+    """Listwise batches on precomputed features: a pure function of ``(seed, step)``.
+
+    ``feats [N, h, w, C]`` are the scans as they are (candidates); each list's query is also
+    held turned by every quarter turn (``views [Q, 4, h, w, C]``, float16).
+    """
+
+    def __init__(self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists):
+        from c2f_jax.training.head import encode_set
+
+        self.feats, self.lists = feats, lists
+        views = [feats[lists.queries].astype(np.float16)]
+        for turn in range(1, TURNS):
+            f, _ = encode_set(net, params, scans.subset(lists.queries), turn=turn)
+            views.append(f.astype(np.float16))
+        self.views = np.stack(views, axis=1)
+
+    def __len__(self) -> int:
+        return len(self.lists.queries)
+
+    def batch(self, seed: int, step: int, queries: int, size: int) -> dict[str, np.ndarray]:
+        """``queries`` lists of ``size`` candidates each: ``query_views [B, 4, h, w, C]``,
+        ``cand_feats [B, size, h, w, C]``, ``positive [B, size]``."""
+        rng = step_rng(seed, 107, step)
+        rows = rng.integers(len(self), size=queries)
+        cols, pos = zip(*(choose_subset(self.lists.positive[r], size, rng) for r in rows))
+        cands = self.lists.candidates[rows[:, None], np.stack(cols)]
+        return dict(
+            query_views=self.views[rows].astype(np.float32),
+            cand_feats=self.feats[cands].astype(np.float32),
+            positive=np.stack(pos),
+        )
+
+
+def choice_recall(net: Network, params, data: RankingData, rows: np.ndarray) -> float:
+    """Share of the lists ``rows`` whose highest tau (best over the turns) is a positive: the
+    coarse-to-fine Recall@1 of those queries, with the default ``verify_turns``."""
+    hits = []
+    for r in rows:
+        cands = data.feats[data.lists.candidates[r]].astype(np.float32)
+        tau, _ = net.verify_turned(params, data.views[r].astype(np.float32), cands)
+        hits.append(data.lists.positive[r][int(np.argmax(np.asarray(tau)))])
+    return float(np.mean(hits))

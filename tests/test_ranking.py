@@ -1,0 +1,151 @@
+"""Stage-3 ranking: candidate lists by the evaluation protocol, the listwise loss, its batches."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from c2f_jax import metrics
+from c2f_jax.config import get_config
+from c2f_jax.model import Network
+from c2f_jax.training import steps
+from c2f_jax.training.cache import load_scan_set
+from c2f_jax.training.head import FeaturePairs
+from c2f_jax.training.losses import listwise_softmax
+from c2f_jax.training.ranking import (
+    RankingData,
+    candidate_lists,
+    choice_recall,
+    choose_subset,
+)
+
+TINY = get_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cache")
+    return load_scan_set(["synthetic:5:120", "synthetic:6:100"], TINY.voxel, root=root)
+
+
+@pytest.fixture(scope="module")
+def ranked(scans):
+    net = Network(TINY)
+    params = net.init(jax.random.PRNGKey(0))
+    pairs = FeaturePairs(net, params, scans)
+    desc = pairs.descriptors(net, params)
+    lists = candidate_lists(desc, scans, k=6, inject=True)
+    return net, params, desc, RankingData(net, params, scans, pairs.feats, lists)
+
+
+def test_lists_follow_the_evaluation_protocol(scans, ranked):
+    _, _, desc, _ = ranked
+    lists = candidate_lists(desc, scans, k=6)
+    for q, cands, pos in zip(*lists[:3]):
+        same = np.flatnonzero(scans.seq == scans.seq[q])
+        database = same[same < q - metrics.EXCLUDE]
+        dist = np.sum((desc[database] - desc[q]) ** 2, axis=1)
+        np.testing.assert_array_equal(cands, database[np.argsort(dist)[:6]])
+        near = np.linalg.norm(scans.positions[cands, :2] - scans.positions[q, :2], axis=1)
+        np.testing.assert_array_equal(pos, near < metrics.RADIUS)
+    xy = [scans.positions[scans.seq == s][:, :2] for s in np.unique(scans.seq)]
+    revisit_queries = sum(int(metrics.revisits(p).sum()) for p in xy)
+    assert 0 < len(lists.queries) <= revisit_queries and not lists.injected.any()
+
+
+def test_injected_lists_hold_a_positive_and_a_negative(scans, ranked):
+    lists = ranked[3].lists
+    assert len(lists.queries) and lists.positive.any(1).all() and (~lists.positive).any(1).all()
+    for q, cands, added in zip(lists.queries, lists.candidates, lists.injected):
+        if added:
+            same = np.flatnonzero(scans.seq == scans.seq[q])
+            database = same[same < q - metrics.EXCLUDE]
+            near = np.linalg.norm(scans.positions[database, :2] - scans.positions[q, :2], axis=1)
+            assert cands[-1] == database[np.argmin(near)]
+
+
+def test_no_revisit_is_a_clear_error(tmp_path):
+    short = load_scan_set(["synthetic:7:40"], TINY.voxel, root=tmp_path)
+    with pytest.raises(ValueError, match="synthetic-7.*revisit"):
+        candidate_lists(np.zeros((len(short), 4)), short, k=3)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.booleans(), min_size=2, max_size=30).filter(any), st.integers(1, 30))
+def test_a_subset_always_holds_a_positive(flags, size):
+    positive = np.array(flags)
+    cols, pos = choose_subset(positive, size, np.random.default_rng(len(flags) + size))
+    assert len(cols) == min(size, len(flags)) and len(set(cols)) == len(cols)
+    assert pos.any()
+    np.testing.assert_array_equal(pos, positive[cols])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(2, 9))
+def test_listwise_softmax_is_the_cross_entropy_of_the_positive_mass(seed, k):
+    rng = np.random.default_rng(seed)
+    scores = rng.uniform(0, 1, (3, k))
+    positive = rng.random((3, k)) < 0.4
+    positive[:, 0] = True
+    p = np.exp(scores / 0.1)
+    want = -np.mean(np.log((p * positive).sum(1) / p.sum(1)))
+    got = float(listwise_softmax(jnp.asarray(scores), jnp.asarray(positive), 0.1))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    grad = jax.grad(lambda s: listwise_softmax(s, jnp.asarray(positive), 0.1))(jnp.asarray(scores))
+    assert (np.asarray(grad)[positive] <= 1e-7).all() and (np.asarray(grad)[~positive] >= 0).all()
+
+
+def test_ranking_loss_is_the_loss_of_the_pipelines_taus(ranked):
+    """The vmapped batch loss equals the loss of net.verify_turned's taus, list by list."""
+    net, params, _, data = ranked
+    batch = data.batch(seed=0, step=3, queries=3, size=4)
+    assert batch["query_views"].shape == (3, 4, *TINY.feature_shape)
+    assert batch["cand_feats"].shape == (3, 4, *TINY.feature_shape)
+    assert batch["positive"].any(1).all()
+    tau = np.stack(
+        [
+            np.asarray(net.verify_turned(params, v, c)[0])
+            for v, c in zip(batch["query_views"], batch["cand_feats"])
+        ]
+    )
+    want = float(listwise_softmax(jnp.asarray(tau), jnp.asarray(batch["positive"]), 0.05))
+    got = float(steps.ranking_loss(net, params, batch, 0.05))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    again = data.batch(seed=0, step=3, queries=3, size=4)
+    jax.tree.map(np.testing.assert_array_equal, batch, again)
+
+
+def test_the_ranking_term_is_learned(ranked):
+    """Steps of the stage-3 step on one fixed batch lower its ranking loss."""
+    net, params, _, data = ranked
+    rank = data.batch(seed=1, step=0, queries=4, size=5)
+    h, w, _ = TINY.feature_shape
+    pairs = dict(
+        feat_p=rank["cand_feats"][:, 0],
+        feat_q=rank["cand_feats"][:, 1],
+        mask_p=np.ones((4, h, w), np.float32),
+        mask_q=np.ones((4, h, w), np.float32),
+        gt_p=np.zeros((4, h, w), np.float32),
+        gt_q=np.zeros((4, h, w), np.float32),
+    )
+    tx = steps.make_optimizer(3e-3, 40, 1, 0.0, 1.0)
+    state = steps.init_state(params, tx, ("overlap",), 0)
+    step = steps.make_stage1_step(net, tx, False, 0.0, ("overlap",), rank_weight=1.0)
+    before = float(steps.ranking_loss(net, params, rank, 0.05))
+    for _ in range(40):
+        state, _ = step(state, {**pairs, "rank": rank})
+    after = float(steps.ranking_loss(net, state["params"], rank, 0.05))
+    assert after < 0.7 * before
+
+
+def test_choice_recall_counts_the_highest_tau(ranked):
+    net, params, _, data = ranked
+    rows = np.arange(min(5, len(data)))
+    hits = []
+    for r in rows:
+        cands = data.feats[data.lists.candidates[r]]
+        tau = np.max([np.asarray(net.verify(params, v, cands)[0]) for v in data.views[r]], 0)
+        hits.append(data.lists.positive[r][np.argmax(tau)])
+    assert choice_recall(net, params, data, rows) == pytest.approx(np.mean(hits))
