@@ -94,6 +94,10 @@ def test_stage3_with_the_ranking_term_selects_by_choice_recall(tmp_path):
     rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
     val = [r for r in rows if r["stage"] == 3 and "val_choice_r1" in r]
     assert val and 0.0 <= val[-1]["val_choice_r1"] <= 1.0 and "val_auc" in val[-1]
+    from matplotlib.image import imread
+
+    # loss, AUC and choice recall: three 4-inch panels at 90 dpi
+    assert imread(tmp_path / "run" / "curves.png").shape[1] == 3 * 4 * 90
 
 
 def test_config_mismatch_is_a_clear_error(tmp_path):

@@ -39,8 +39,13 @@ class MetricsLog:
 PANELS = {
     1: [(1, "loss", "stage 1: overlap loss"), (1, "val_iou", "stage 1: validation IoU")],
     2: [(2, "loss", "stage 2: triplet loss"), (2, "val_recall1", "stage 2: validation Recall@1")],
-    3: [(3, "loss", "stage 3: overlap head loss"), (3, "val_auc", "stage 3: validation tau AUC")],
+    3: [
+        (3, "loss", "stage 3: overlap head loss"),
+        (3, "val_auc", "stage 3: validation tau AUC"),
+        (3, "val_choice_r1", "stage 3: validation CF Recall@1"),
+    ],
 }
+OPTIONAL = {"val_choice_r1"}  # panels drawn only when the log holds the key
 
 
 def plot_curves(log: MetricsLog, path: str | Path) -> Path:
@@ -53,7 +58,8 @@ def plot_curves(log: MetricsLog, path: str | Path) -> Path:
 
     rows = log.rows()
     stages = sorted({r["stage"] for r in rows if "stage" in r} & set(PANELS)) or [1, 2]
-    panels = [panel for stage in stages for panel in PANELS[stage]]
+    keys = {k for r in rows for k in r}
+    panels = [p for s in stages for p in PANELS[s] if p[1] not in OPTIONAL or p[1] in keys]
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.5))
     for ax, (stage, key, title) in zip(axes, panels):
         pts = [
