@@ -33,4 +33,5 @@ def get_config():
     s2.eval_every, s2.ckpt_every, s2.mine_every, s2.mine_after = 100, 50, 50, 50
     s2.time_budget_min = 26.0
     c.stage3.hard_fraction = 0.3  # pairs of a scan and a place its descriptor confuses it with
+    c.stage3.rank_weight = 1.0  # + the listwise loss on the choice among the candidates
     return c
