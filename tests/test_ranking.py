@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from nets_helpers import tiny_net, tiny_params
 
 from c2f_jax import metrics
 from c2f_jax.config import get_config
-from c2f_jax.model import Network
 from c2f_jax.training import steps
 from c2f_jax.training.cache import load_scan_set
 from c2f_jax.training.head import FeaturePairs
@@ -26,14 +26,14 @@ TINY = get_config("tiny")
 
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cache")
-    return load_scan_set(["synthetic:5:120", "synthetic:6:100"], TINY.voxel, root=root)
+    """Two out-and-back drives long enough for 6-candidate lists beyond the 50-scan window."""
+    sources = ["synthetic:5:120", "synthetic:6:100"]
+    return load_scan_set(sources, TINY.voxel, root=tmp_path_factory.mktemp("cache"))
 
 
 @pytest.fixture(scope="module")
 def ranked(scans):
-    net = Network(TINY)
-    params = net.init(jax.random.PRNGKey(0))
+    net, params = tiny_net(), tiny_params()
     pairs = FeaturePairs(net, params, scans)
     desc = pairs.descriptors(net, params)
     lists = candidate_lists(desc, scans, k=6, inject=True)
