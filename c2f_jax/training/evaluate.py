@@ -60,6 +60,17 @@ def padded_map(fn, items: np.ndarray, chunk: int) -> np.ndarray:
     return np.concatenate(out)
 
 
+def encode_set(net: Network, params, scans: ScanSet, batch: int = 32, turn: int = 0):
+    """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan turned by
+    ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` turns them)."""
+    feats, masks = [], []
+    for start in range(0, len(scans), batch):
+        bev = np.rot90(scans.bev(np.arange(start, min(start + batch, len(scans)))), turn, (1, 2))
+        feats.append(padded_map(lambda b: net.encode(params, b), bev, batch))
+        masks.append(padded_map(net.feature_mask, bev, batch))
+    return np.concatenate(feats), np.concatenate(masks)
+
+
 def descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 64) -> np.ndarray:
     """Descriptors ``[N, D]`` of cached views ``[N, T, h, w, C]`` (any float dtype)."""
     return padded_map(lambda f: net.describe(params, f.astype(np.float32)), feats, chunk)

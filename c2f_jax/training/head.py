@@ -12,7 +12,9 @@ encoder features are computed once, so a step costs only the head (~0.1-0.2 s fo
 other places whose descriptors are nearest to its own: the candidates coarse-to-fine must
 reject. Half of them show the scan turned by a quarter turn, as ``verify_turns`` does. Re-fit
 from the shipped head (``--config.stage3.reinit=False``), these lift coarse-to-fine Recall@1 on
-the validation set (see c2f_jax/pretrained/small/TRAINING.md).
+the validation set (see c2f_jax/pretrained/small/TRAINING.md). ``stage3.rank_weight`` adds a
+listwise loss on the head's choice among each revisit query's candidates and selects by that
+choice on validation queries (c2f_jax/training/ranking.py).
 """
 
 from __future__ import annotations
@@ -29,21 +31,10 @@ from c2f_jax.training import checkpointing as ckpt_lib
 from c2f_jax.training import steps
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
-from c2f_jax.training.evaluate import bev_descriptors, descriptors, padded_map
+from c2f_jax.training.evaluate import bev_descriptors, descriptors, encode_set
 from c2f_jax.training.metrics_log import MetricsLog
 from c2f_jax.training.ranking import RankingData, candidate_lists, choice_recall
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose, yaw_matrix
-
-
-def encode_set(net: Network, params, scans: ScanSet, batch: int = 32, turn: int = 0):
-    """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan turned by
-    ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` turns them)."""
-    feats, masks = [], []
-    for start in range(0, len(scans), batch):
-        bev = np.rot90(scans.bev(np.arange(start, min(start + batch, len(scans)))), turn, (1, 2))
-        feats.append(padded_map(lambda b: net.encode(params, b), bev, batch))
-        masks.append(padded_map(net.feature_mask, bev, batch))
-    return np.concatenate(feats), np.concatenate(masks)
 
 
 def sample_pairs(
@@ -221,8 +212,13 @@ def run_stage3(
     data = FeaturePairs(net, params, train, seed=config.seed, **hard)
     val_data = FeaturePairs(net, params, val, seed=config.seed + 1, **hard)
     fixed = val_data.sample(step_rng(config.seed, 105, 0), c.val_pairs)
-    next_batch = lambda s: data.batch(config.seed, s, c.batch_size)  # noqa: E731
-    validate = lambda st: tau_separation(net, st["params"], val_data, fixed)  # noqa: E731
+
+    def next_batch(s: int) -> dict:
+        return data.batch(config.seed, s, c.batch_size)
+
+    def validate(state) -> dict:
+        return tau_separation(net, state["params"], val_data, fixed)
+
     rank_weight, best_key = c.get("rank_weight", 0.0), "auc"
     if rank_weight:
         next_batch, validate = _with_ranking(

@@ -21,6 +21,7 @@ from c2f_jax import metrics
 from c2f_jax.model import Network
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
+from c2f_jax.training.evaluate import encode_set
 
 TURNS = 4
 
@@ -99,8 +100,6 @@ class RankingData:
     """
 
     def __init__(self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists):
-        from c2f_jax.training.head import encode_set
-
         self.feats, self.lists = feats, lists
         views = [feats[lists.queries].astype(np.float16)]
         for turn in range(1, TURNS):
