@@ -31,7 +31,7 @@ from c2f_jax.model import Network
 from c2f_jax.pipeline import RecognizerConfig
 from c2f_jax.training.cache import load_scan_set, parse_sources
 from c2f_jax.training.checkpointing import load_pretrained
-from c2f_jax.training.evaluate import padded_map
+from c2f_jax.training.evaluate import padded_map, window_scans
 
 METHODS = ("AD", "top-K", "CF", "CF-turned", "CF-4turns")
 
@@ -65,8 +65,7 @@ def split_by_heading(
         pos, d, v = scans.positions[idx], desc[idx], views[idx]
         forward = scans.poses[idx][:, [0, 2], 0]
         heading = np.arctan2(forward[:, 1], forward[:, 0])
-        stride = max(1, int(np.median(np.diff(scans.frames[idx]))))
-        ex = max(1, exclude_frames // stride)
+        ex = window_scans(scans.frames[idx], exclude_frames)
         hits = {m: {"same": [], "reverse": []} for m in METHODS + fused_names(fusion)}
         for q in np.flatnonzero(metrics.revisits(pos, exclude=ex, radius=metrics.RADIUS)):
             near = np.linalg.norm(pos[: q - ex] - pos[q], axis=1)

@@ -245,6 +245,9 @@ class Network:
         the index of the view that gave it. The overlap head is not rotation-equivariant, so a
         reverse revisit scores far higher against the query turned by 180 degrees.
         """
+        if not isinstance(cand_feats, overlap.Entry):  # prepare the candidates once, not per view
+            self._check(cand_feats, self.config.feature_shape, "cand_feats")
+            cand_feats = self.apply_prepare_candidate(params, cand_feats)
         taus = jnp.stack([self.apply_verify(params, v, cand_feats)[0] for v in query_views])
         return jnp.max(taus, axis=0), jnp.argmax(taus, axis=0)
 

@@ -85,6 +85,12 @@ def bev_descriptors(net: Network, params: dict, scans: ScanSet, chunk: int = 32)
     return np.concatenate(out)
 
 
+def window_scans(frames: np.ndarray, exclude_frames: int) -> int:
+    """The exclusion window in scans of one sequence kept every n-th frame (``frames [N]``)."""
+    stride = max(1, int(np.median(np.diff(frames)))) if len(frames) > 1 else 1
+    return max(1, exclude_frames // stride)
+
+
 def recall_at_1(
     desc: np.ndarray, scans: ScanSet, exclude_frames: int = 50, radius: float = 10.0
 ) -> float:
@@ -97,8 +103,7 @@ def recall_at_1(
     for s in np.unique(scans.seq):
         idx = np.flatnonzero(scans.seq == s)
         frames, pos, d = scans.frames[idx], scans.positions[idx], desc[idx]
-        stride = max(1, int(np.median(np.diff(frames))) if len(frames) > 1 else 1)
-        exclude = max(1, exclude_frames // stride)
+        exclude = window_scans(frames, exclude_frames)
         has = metrics.revisits(pos, exclude=exclude, radius=radius)
         queries = np.flatnonzero(has)
         if len(queries) == 0:

@@ -21,7 +21,7 @@ from c2f_jax import metrics
 from c2f_jax.model import Network
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
-from c2f_jax.training.evaluate import encode_set
+from c2f_jax.training.evaluate import encode_set, window_scans
 
 TURNS = 4
 
@@ -53,8 +53,7 @@ def candidate_lists(
     for s in np.unique(scans.seq):
         idx = np.flatnonzero(scans.seq == s)
         xy = scans.positions[idx][:, :2]
-        stride = max(1, int(np.median(np.diff(scans.frames[idx])))) if len(idx) > 1 else 1
-        ex = max(1, exclude_frames // stride)
+        ex = window_scans(scans.frames[idx], exclude_frames)
         for q in np.flatnonzero(metrics.revisits(xy, exclude=ex, radius=radius)):
             near = np.linalg.norm(xy[: q - ex] - xy[q], axis=1)
             top = np.argsort(np.sum((desc[idx[: q - ex]] - desc[idx[q]]) ** 2, axis=1))[:k]
