@@ -57,6 +57,19 @@ flags.DEFINE_integer(
     "cf: also verify the top k of the descriptor summed over this many turned views (2 or 4; "
     "up to 2k pairs). Default: RecognizerConfig's (1: off).",
 )
+flags.DEFINE_integer(
+    "select_turns",
+    None,
+    "Select the k candidates by the nearest of the query's descriptors as it is (1, the paper), "
+    "also turned by 180 degrees (2) or by every quarter turn (4: crossings). "
+    "Default: RecognizerConfig's.",
+)
+flags.DEFINE_float(
+    "turn_penalty",
+    None,
+    "Added to the descriptor distance of a turned query view (select_turns > 1). "
+    "Default: RecognizerConfig's.",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

@@ -62,15 +62,26 @@ TURN_OPTIONS = {
     "turned 180 deg; 4: every quarter turn)",
     "union_turns": "also verify the top K of the descriptor summed over this many turned views "
     "(1: off)",
+    "select_turns": "query views whose nearest descriptor distance selects the K candidates "
+    "(1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
+    "turn_penalty": "added to the descriptor distance of a turned query view (--select-turns > 1)",
 }
 
 
 def add_turn_options(parser: argparse.ArgumentParser) -> None:
-    """``--verify-turns``, ``--describe-turns``, ``--union-turns`` (RecognizerConfig's defaults)."""
+    """``--verify-turns``, ``--describe-turns``, ... (RecognizerConfig's defaults)."""
     for name, text in TURN_OPTIONS.items():
         flag = "--" + name.replace("_", "-")
         default = getattr(RecognizerConfig, name)
-        parser.add_argument(flag, type=int, default=default, choices=TURNS, help=text)
+        if isinstance(default, float):
+            parser.add_argument(flag, type=float, default=default, help=text)
+        else:
+            parser.add_argument(flag, type=int, default=default, choices=TURNS, help=text)
+
+
+def turn_settings(args) -> dict[str, Any]:
+    """The :data:`TURN_OPTIONS` values of parsed ``args``."""
+    return {name: getattr(args, name) for name in TURN_OPTIONS}
 
 
 def parse() -> argparse.Namespace:
@@ -146,9 +157,7 @@ def run_key(args, checkpoint: str, model: str | None, sequence: str) -> dict[str
         "limit": args.limit,
         "exclude": args.exclude,
         "scan_context": args.scan_context,
-        "verify_turns": args.verify_turns,
-        "describe_turns": args.describe_turns,
-        "union_turns": args.union_turns,
+        **turn_settings(args),
         "model": model,
         "weights": weights_fingerprint(checkpoint),
     }
@@ -197,9 +206,7 @@ def eval_config(args, checkpoint, model, sequence: str, **changes) -> EvalConfig
         out=str(args.out / "runs"),
         plots=False,
         scan_context=args.scan_context,
-        verify_turns=args.verify_turns,
-        describe_turns=args.describe_turns,
-        union_turns=args.union_turns,
+        **turn_settings(args),
     )
     return dataclasses.replace(base, **changes)
 

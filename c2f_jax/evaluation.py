@@ -53,8 +53,9 @@ class EvalConfig:
     ``scan_context``: also run the Scan Context baseline (needs poses) for the table.
     ``verify_turns``: views of the query the overlap head verifies; ``describe_turns``: views
     whose descriptors are summed into each scan's descriptor; ``union_turns``: also verify the
-    top ``k`` of the descriptor summed over that many views (see
-    :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for each).
+    top ``k`` of the descriptor summed over that many views; ``select_turns``: query views whose
+    nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one
+    (see :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for each).
     """
 
     dataset: str = "sim"
@@ -73,6 +74,8 @@ class EvalConfig:
     verify_turns: int = RecognizerConfig.verify_turns
     describe_turns: int = RecognizerConfig.describe_turns
     union_turns: int = RecognizerConfig.union_turns
+    select_turns: int = RecognizerConfig.select_turns
+    turn_penalty: float = RecognizerConfig.turn_penalty
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -384,6 +387,8 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         verify_turns=config.verify_turns,
         describe_turns=config.describe_turns,
         union_turns=config.union_turns,
+        select_turns=config.select_turns,
+        turn_penalty=config.turn_penalty,
     )
 
 

@@ -46,7 +46,12 @@ class RecognizerConfig:
     ``union_turns`` (``cf``; 1: off, the paper): every scan also keeps the descriptor summed over
     that many turned views, and the query verifies the top ``k`` of both descriptors (the
     second list without the scans already in the first), so up to ``2 k`` pairs. ``candidates``,
-    ``distances`` and ``taus`` of a result stay those of the first descriptor."""
+    ``distances`` and ``taus`` of a result stay those of the first descriptor.
+    ``select_turns`` (1: the paper): the query is described as it is and turned by 180 degrees
+    (2) or by every quarter turn (4), and a database scan's distance is the smallest over those
+    views, ``turn_penalty`` added for a turned one (:func:`~c2f_jax.retrieval.turned_distance`):
+    crossings and reverse revisits are found by a turned view. The database is unchanged and
+    the views are those ``verify_turns`` encodes, so it costs only the views' descriptors."""
 
     mode: str = "cf"
     k: int = 25
@@ -59,6 +64,8 @@ class RecognizerConfig:
     verify_turns: int = 4
     describe_turns: int = 1
     union_turns: int = 1
+    select_turns: int = 1
+    turn_penalty: float = 0.1
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -67,9 +74,17 @@ class RecognizerConfig:
             raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
         if self.initial_capacity < 1:
             raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
-        for name in ("verify_turns", "describe_turns", "union_turns"):
+        for name in ("verify_turns", "describe_turns", "union_turns", "select_turns"):
             if getattr(self, name) not in TURNS:
                 raise ValueError(f"{name} must be one of {TURNS}, got {getattr(self, name)}")
+        if self.select_turns > 1 and (self.describe_turns > 1 or self.union_turns > 1):
+            raise ValueError(
+                f"select_turns={self.select_turns} works on the descriptor of the scan as it is: "
+                f"needs describe_turns=1 and union_turns=1, got {self.describe_turns} and "
+                f"{self.union_turns}"
+            )
+        if not self.turn_penalty >= 0:
+            raise ValueError(f"turn_penalty must be >= 0, got {self.turn_penalty}")
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 
@@ -173,9 +188,9 @@ def _kernels(network):
     from c2f_jax.retrieval import select_candidates
 
     @functools.partial(jax.jit, static_argnames="k")
-    def select(query_desc, db_desc, num_database, k):
+    def select(query_desc, db_desc, num_database, k, turn_penalty=0.0):
         valid = jnp.arange(db_desc.shape[0]) < num_database
-        return select_candidates(query_desc, db_desc, k, valid)
+        return select_candidates(query_desc, db_desc, k, valid, turn_penalty)
 
     @jax.jit
     def verify_at(params, query_views, entries, idx):
@@ -217,13 +232,18 @@ class PlaceRecognizer:
                 f"describe_turns={config.describe_turns}: the descriptor of config "
                 f"{self.model_config.name!r} already pools {pooled} turned views; use 1"
             )
+        if config.select_turns > 1 and pooled > 1:
+            raise ValueError(
+                f"select_turns={config.select_turns}: the descriptor of config "
+                f"{self.model_config.name!r} already pools {pooled} turned views; use 1"
+            )
         if config.union_turns > 1 and (pooled > 1 or config.mode != "cf"):
             raise ValueError(
                 f"union_turns={config.union_turns} needs mode 'cf' and a descriptor config "
                 f"without pooled turns (mode {config.mode!r}, turns {pooled})"
             )
         self._insert_turns = max(pooled, config.describe_turns, config.union_turns)
-        self._turns = max(self._insert_turns, config.verify_turns)
+        self._turns = max(self._insert_turns, config.verify_turns, config.select_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
 
@@ -276,6 +296,7 @@ class PlaceRecognizer:
         timings: dict[str, float] = {}
         views, keys = self._embed(scan, timings)
         exclude = self.config.exclude if exclude is None else exclude
+        keys = self._with_probe(views, keys, timings)
         return self._search(views, keys, len(self), len(self) - exclude, timings)
 
     def process(self, scan) -> QueryResult:
@@ -283,9 +304,20 @@ class PlaceRecognizer:
         timings: dict[str, float] = {}
         views, keys = self._embed(scan, timings)
         index = len(self)
-        result = self._search(views, keys, index, index - self.config.exclude, timings)
+        probed = self._with_probe(views, keys, timings)
+        result = self._search(views, probed, index, index - self.config.exclude, timings)
         self._insert(views[0], keys, timings)
         return result
+
+    def _with_probe(self, views, keys, timings) -> dict:
+        """``keys`` + ``"probe"``: the query descriptor(s) the selection compares, ``[D]`` or
+        ``[S, D]`` for the ``S = select_turns`` views (not stored in the database)."""
+        turns = self.config.select_turns
+        if turns == 1:
+            return {**keys, "probe": keys["desc"]}
+        chosen = views[:: self._turns // turns]
+        probe = _timed(timings, "describe", self.network.describe, self.params, chosen)
+        return {**keys, "probe": probe}
 
     def _insert(self, feat, keys, timings) -> int:
         entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
@@ -302,7 +334,14 @@ class PlaceRecognizer:
             )
         db = self._store.data
         idx, dist = _timed(
-            timings, "select", self._select, keys["desc"], db["desc"], num_database, cfg.depth
+            timings,
+            "select",
+            self._select,
+            keys["probe"],
+            db["desc"],
+            num_database,
+            cfg.depth,
+            cfg.turn_penalty,
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
         taus = np.full(len(idx), np.nan)

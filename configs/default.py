@@ -97,6 +97,10 @@ def get_config() -> ml_collections.ConfigDict:
     # with train_encoder (not in_batch): negatives also back-propagate into the encoder
     c.stage2.negative_grad = False
     c.stage2.feature_views = 1  # cached encoder views per scan (view >= 1: random yaw / occlusion)
+    # > 1: the query is seen turned that many ways and its distance is the smallest over them,
+    # + turn_penalty for a turned view (RecognizerConfig.select_turns); 1: the paper
+    c.stage2.query_turns = 1
+    c.stage2.turn_penalty = 0.1
     c.stage2.log_every = 5
     c.stage2.eval_every = 100
     c.stage2.ckpt_every = 50

@@ -275,3 +275,37 @@ def test_union_needs_cf():
     net, params = tiny_network()
     with pytest.raises(ValueError, match="union_turns"):
         PlaceRecognizer(net, params, RecognizerConfig(mode="ad", union_turns=2))
+
+
+def test_turned_query_views_find_a_scan_seen_turned():
+    """With ``select_turns = 4`` a scan driven through at a right angle (the cloud turned by 90
+    degrees about the sensor) finds the original: one of its turned views is that scan's BEV
+    exactly, so its distance is the penalty alone, and nothing else is nearer."""
+    net, params = tiny_network()
+    scans = toy()[1][:12]
+    points = scans[3].points
+    turned = points.copy()
+    turned[:, 0], turned[:, 1] = -points[:, 1], points[:, 0]
+    penalty = 0.01
+    cfg = RecognizerConfig(
+        mode="cf", k=3, num_ranked=4, exclude=0, select_turns=4, turn_penalty=penalty
+    )
+    rec = PlaceRecognizer(net, params, cfg)
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, select_turns=1))
+    for scan in scans:
+        rec.add(scan)
+        plain.add(scan)
+    result = rec.query(turned)
+    assert result.candidates[0] == 3
+    np.testing.assert_allclose(result.distances[0], penalty, atol=1e-3)
+    assert plain.query(turned).distances[0] > 10 * penalty
+    np.testing.assert_array_equal(rec.query(points).candidates, plain.query(points).candidates)
+
+
+def test_select_turns_refuses_summed_descriptors():
+    with pytest.raises(ValueError, match="select_turns"):
+        RecognizerConfig(select_turns=4, describe_turns=2)
+    with pytest.raises(ValueError, match="select_turns"):
+        RecognizerConfig(select_turns=4, union_turns=4)
+    with pytest.raises(ValueError, match="turn_penalty"):
+        RecognizerConfig(turn_penalty=-0.1)

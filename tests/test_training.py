@@ -10,7 +10,12 @@ from c2f_jax.model import Network
 from c2f_jax.training import checkpointing
 from c2f_jax.training.cache import augment_bev, load_scan_set
 from c2f_jax.training.data import AugmentConfig, PairSampler, PlaceSampler, TripletSampler
-from c2f_jax.training.losses import in_batch_lazy_triplet, lazy_triplet, weighted_bce
+from c2f_jax.training.losses import (
+    in_batch_lazy_triplet,
+    lazy_triplet,
+    turned_lazy_triplet,
+    weighted_bce,
+)
 from c2f_jax.training.supervision import (
     feature_occupancy,
     overlap_ground_truth,
@@ -135,6 +140,30 @@ def test_lazy_triplet_values():
     )
     with pytest.raises(ValueError, match="reduce_negatives"):
         lazy_triplet(q, pos, neg, reduce_negatives="mean")
+
+
+def test_turned_lazy_triplet_is_the_lazy_triplet_of_the_nearest_view():
+    """One view: the lazy triplet. A turned view equal to the positive makes its distance the
+    penalty; a negative near any view is a hard one."""
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(3, 1, 5)).astype(np.float32)
+    pos, neg = rng.normal(size=(3, 2, 5)), rng.normal(size=(3, 4, 5))
+    for reduce in ("max", "sum"):
+        np.testing.assert_allclose(
+            turned_lazy_triplet(q, pos, neg, 0.7, 0.3, reduce),
+            lazy_triplet(q[:, 0], pos, neg, 0.3, reduce),
+            rtol=1e-5,
+        )
+    far = jnp.array([[[1.0, 0.0], [0.0, 1.0]]])  # the query as it is, turned a quarter
+    pos = jnp.array([[[0.0, 1.0]]])  # = the turned view
+    neg = jnp.array([[[-1.0, 0.0]]])  # 2 from view 0, sqrt(2) from view 1
+    penalty = 0.1
+    d_neg = min(2.0, np.sqrt(2.0) + penalty) ** 2
+    want = max(0.0, 0.3 + penalty**2 - d_neg)
+    np.testing.assert_allclose(turned_lazy_triplet(far, pos, neg, penalty, 0.3), want, atol=1e-5)
+    close = jnp.array([[[0.1, 0.99]]])
+    want = 0.3 + penalty**2 - (np.linalg.norm(np.array([0.1, 0.99]) - [0.0, 1.0]) + penalty) ** 2
+    np.testing.assert_allclose(turned_lazy_triplet(far, pos, close, penalty, 0.3), want, atol=1e-5)
 
 
 def test_in_batch_lazy_triplet_matches_explicit_triplets():

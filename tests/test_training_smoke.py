@@ -82,6 +82,24 @@ def test_stage2_can_train_the_encoder_and_stage3_refits_the_head(tmp_path, in_ba
     )
 
 
+def test_stage2_with_turned_queries_validates_both_selections(tmp_path):
+    """``stage2.query_turns = 4``: the queries' turned views are cached, the step trains on
+    them, and validation logs the turned selection's Recall@1 and the plain one's."""
+    c = _tiny(tmp_path)
+    c.stages = "2"
+    c.stage2.query_turns = 4
+    results = loop.train_and_evaluate(c, tmp_path / "run")
+    assert results["stage2"]["best_step"] == 2
+    assert (tmp_path / "run" / "stage2" / "features_train_turned4.npy").exists()
+    rows = [r for r in MetricsLog(tmp_path / "run" / "metrics.jsonl").rows() if r["stage"] == 2]
+    val = [r for r in rows if "val_recall1" in r]
+    assert val and all(0.0 <= r["val_recall1_plain"] <= 1.0 for r in val)
+    assert all(np.isfinite(r["loss"]) for r in rows if "loss" in r)
+    c.stage2.in_batch = True
+    with pytest.raises(ValueError, match="query_turns"):
+        loop.train_and_evaluate(c, tmp_path / "other")
+
+
 def test_stage3_with_the_ranking_term_selects_by_choice_recall(tmp_path):
     c = _tiny(tmp_path)
     c.stages = "3"

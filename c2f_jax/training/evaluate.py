@@ -76,6 +76,17 @@ def descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 64) 
     return padded_map(lambda f: net.describe(params, f.astype(np.float32)), feats, chunk)
 
 
+def view_descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 16) -> np.ndarray:
+    """Descriptors ``[N, S, D]`` of each of the ``S`` turned views ``[N, S, h, w, C]`` of a scan
+    (a descriptor config that describes one view at a time)."""
+
+    def describe(f):
+        flat = f.reshape(-1, 1, *f.shape[2:]).astype(np.float32)
+        return np.asarray(net.describe(params, flat)).reshape(*f.shape[:2], -1)
+
+    return padded_map(describe, feats, chunk)
+
+
 def bev_descriptors(net: Network, params: dict, scans: ScanSet, chunk: int = 32) -> np.ndarray:
     """Descriptors ``[N, D]`` of every scan of ``scans``, through encoder and descriptor."""
     out = []
@@ -92,17 +103,25 @@ def window_scans(frames: np.ndarray, exclude_frames: int) -> int:
 
 
 def recall_at_1(
-    desc: np.ndarray, scans: ScanSet, exclude_frames: int = 50, radius: float = 10.0
+    desc: np.ndarray,
+    scans: ScanSet,
+    exclude_frames: int = 50,
+    radius: float = 10.0,
+    turn_penalty: float = 0.0,
 ) -> float:
     """Descriptor-only Recall@1 with the evaluation protocol, per sequence of ``scans``, pooled.
 
     A query is counted when a scan more than ``exclude_frames`` source frames earlier lies within
     ``radius`` m; it is correct when its nearest earlier descriptor (outside the window) does.
+    ``desc`` ``[N, D]``, or ``[N, S, D]``: each scan turned ``S`` ways, the query's distance the
+    smallest over its views (``turn_penalty`` added for a turned one), to view 0 of the others
+    (``RecognizerConfig.select_turns``).
     """
+    views = desc if desc.ndim == 3 else desc[:, None]
     hits, counted = 0, 0
     for s in np.unique(scans.seq):
         idx = np.flatnonzero(scans.seq == s)
-        frames, pos, d = scans.frames[idx], scans.positions[idx], desc[idx]
+        frames, pos, d = scans.frames[idx], scans.positions[idx], views[idx]
         exclude = window_scans(frames, exclude_frames)
         has = metrics.revisits(pos, exclude=exclude, radius=radius)
         queries = np.flatnonzero(has)
@@ -110,8 +129,9 @@ def recall_at_1(
             continue
         best = np.empty(len(queries), np.int64)
         for n, q in enumerate(queries):
-            dist = np.sum((d[: q - exclude] - d[q]) ** 2, axis=1)
-            best[n] = int(np.argmin(dist))
+            dist = np.linalg.norm(d[: q - exclude, None, 0] - d[q][None], axis=-1)
+            dist[:, 1:] += turn_penalty
+            best[n] = int(np.argmin(dist.min(axis=1)))
         correct = metrics.match_correct(pos, queries, best[:, None], radius=radius)
         hits += int(correct.sum())
         counted += len(queries)

@@ -12,6 +12,7 @@ Workdir layout::
 
 from __future__ import annotations
 
+import functools
 import json
 import queue
 import threading
@@ -306,11 +307,12 @@ def _feature_cache(
     aug: AugmentConfig,
     seed: int,
     chunk: int = 8,
+    turns: int | None = None,
 ) -> np.ndarray:
     """Frozen-encoder features ``[V, N, T, h, w, C]`` float16 of ``scans`` (view 0 plain, others
-    augmented; ``T`` turns of each, see :meth:`Network.encode_turns`)."""
+    augmented; ``T`` turns of each, default the descriptor's, see :meth:`Network.encode_turns`)."""
     h, w, ch = net.config.feature_shape
-    turns = net.config.descriptor.turns
+    turns = net.config.descriptor.turns if turns is None else turns
     meta_path = path.with_suffix(".json")
     digest = float(sum(float(np.sum(np.abs(x))) for x in jax.tree.leaves(params["encoder"])))
     meta = {"n": len(scans), "views": views, "turns": turns, "encoder_l1": digest}
@@ -330,7 +332,7 @@ def _feature_cache(
             bev = scans.bev(np.arange(s, min(s + chunk, len(scans))))
             if v:
                 bev = np.stack([random_view(b, voxel, rng, aug)[0] for b in bev])
-            feat = evaluate.padded_map(lambda b: net.encode_turns(params, b), bev, chunk)
+            feat = evaluate.padded_map(lambda b: net.encode_turns(params, b, turns), bev, chunk)
             out[v, s : s + len(bev)] = feat.astype(np.float16)
     out.flush()
     del out
@@ -340,11 +342,35 @@ def _feature_cache(
 
 
 class _FeatureTriplets:
-    """Stage-2 data on frozen-encoder feature caches (the paper's setting)."""
+    """Stage-2 data on frozen-encoder feature caches (the paper's setting). With
+    ``stage2.query_turns > 1`` also the turned views of every scan, for the queries."""
 
     def __init__(self, net, params, train: ScanSet, val: ScanSet, folder: Path, config):
         c, model = config.stage2, net.config
         self.net, self.seed = net, config.seed
+        self.query_turns = int(c.get("query_turns", 1))
+        self.turn_penalty = float(c.get("turn_penalty", 0.0))
+        if self.query_turns > 1 and model.descriptor.turns > 1:
+            raise ValueError(
+                f"stage2.query_turns={self.query_turns}: the descriptor of config "
+                f"{model.name!r} already pools {model.descriptor.turns} turned views; use 1"
+            )
+        turned = {}
+        for name, scans in (("train", train), ("val", val)):
+            if self.query_turns > 1:
+                turned[name] = _feature_cache(
+                    net,
+                    params,
+                    scans,
+                    folder / f"features_{name}_turned{self.query_turns}.npy",
+                    1,
+                    model.voxel,
+                    _augment(config),
+                    config.seed,
+                    turns=self.query_turns,
+                )[0]
+        self.query_feats = np.array(turned["train"]) if turned else None
+        self.val_turned = turned.get("val")
         self.feats = np.array(
             _feature_cache(
                 net,
@@ -368,14 +394,19 @@ class _FeatureTriplets:
             config.seed,
         )[0]
 
-    def batch(self, idx: np.ndarray, step: int) -> np.ndarray:
+    def batch(self, idx: np.ndarray, step: int):
         view = step_rng(self.seed, 4, step).integers(self.feats.shape[0], size=idx.shape)
-        return self.feats[view, idx]
+        if self.query_feats is None:
+            return self.feats[view, idx]
+        return {"query": self.query_feats[idx[:, 0]], "others": self.feats[view, idx][:, 1:]}
 
     def train_descriptors(self, params: dict) -> np.ndarray:
         return evaluate.descriptors(self.net, params, self.feats[0])
 
     def val_descriptors(self, params: dict) -> np.ndarray:
+        """``[N, D]``, or ``[N, S, D]`` of the turned views with ``query_turns > 1``."""
+        if self.val_turned is not None:
+            return evaluate.view_descriptors(self.net, params, self.val_turned)
         return evaluate.descriptors(self.net, params, self.val_feats)
 
 
@@ -440,9 +471,22 @@ def run_stage2(
             return {"grids": data.batch(idx, step), "negative": negative}
         return data.batch(sampler.batch(config.seed, step, c.batch_size), step)
 
+    turned = not end_to_end and data.query_turns > 1
+    if turned and in_batch:
+        raise ValueError(
+            "stage2.query_turns > 1 works with the sampled triplets: set stage2.in_batch=False"
+        )
+    turn_penalty = data.turn_penalty if turned else None
+
     def validate(state: dict) -> dict:
         desc = data.val_descriptors(state["params"])
-        return {"recall1": evaluate.recall_at_1(desc, val, radius=c.pos_radius)}
+        recall = functools.partial(evaluate.recall_at_1, scans=val, radius=c.pos_radius)
+        if not turned:
+            return {"recall1": recall(desc)}
+        return {
+            "recall1": recall(desc, turn_penalty=turn_penalty),
+            "recall1_plain": recall(desc[:, 0]),
+        }
 
     with ckpt_lib.Checkpointer(folder, max_to_keep=c.keep) as ckpt:
         abstract = _abstract(fresh)
@@ -457,6 +501,7 @@ def run_stage2(
             train_encoder=end_to_end,
             negative_grad=bool(c.get("negative_grad", False)),
             in_batch_negatives=c.negatives if in_batch else 0,
+            turn_penalty=turn_penalty,
         )
         state = _fit(
             2,

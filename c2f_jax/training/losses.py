@@ -86,6 +86,39 @@ def lazy_triplet(
     )
 
 
+def turned_squared_distance(
+    query_views: jax.Array, others: jax.Array, turn_penalty: float
+) -> jax.Array:
+    """Query views ``[B, S, D]`` (view 0: as it is) to ``others`` ``[B, K, D]`` -> ``[B, K]``:
+    the square of the retrieval distance of ``select_turns``, the smallest over the views of
+    the Euclidean distance plus ``turn_penalty`` for a turned view."""
+    sq = jnp.sum((query_views[:, :, None, :] - others[:, None]) ** 2, axis=-1)
+    penalty = jnp.where(jnp.arange(query_views.shape[1]) > 0, turn_penalty, 0.0)
+    dist = jnp.sqrt(sq + 1e-12) + penalty[None, :, None]
+    return jnp.min(dist, axis=1) ** 2
+
+
+def turned_lazy_triplet(
+    query_views: jax.Array,
+    positives: jax.Array,
+    negatives: jax.Array,
+    turn_penalty: float,
+    margin: float = 0.3,
+    reduce_negatives: str = "max",
+    positive: str = "hardest",
+) -> jax.Array:
+    """:func:`lazy_triplet` with the query's turned views ``[B, S, D]``
+    (:func:`turned_squared_distance`): a place seen at a crossing may be matched by a turned
+    view, while a negative must be far from every view."""
+    return _triplet_hinge(
+        turned_squared_distance(query_views, positives, turn_penalty),
+        turned_squared_distance(query_views, negatives, turn_penalty),
+        margin,
+        reduce_negatives,
+        positive,
+    )
+
+
 def in_batch_lazy_triplet(
     desc: jax.Array,
     negative: jax.Array,

@@ -20,6 +20,7 @@ from c2f_jax.training.losses import (
     lazy_triplet,
     listwise_softmax,
     pair_score_bce,
+    turned_lazy_triplet,
     weighted_bce,
 )
 
@@ -163,6 +164,22 @@ def triplet_loss(net: Network, params: dict, feats: jax.Array, num_pos: int, **k
     return lazy_triplet(desc[:, 0], desc[:, 1 : 1 + num_pos], desc[:, 1 + num_pos :], **kwargs)
 
 
+def turned_triplet_loss(
+    net: Network, params: dict, batch: dict, num_pos: int, turn_penalty: float, **kwargs
+) -> jax.Array:
+    """:func:`~c2f_jax.training.losses.turned_lazy_triplet` on cached features: ``"query"``
+    ``[B, S, h, w, C]`` (the query turned ``S`` ways) and ``"others"`` ``[B, P + N, 1, h, w, C]``."""
+    query, others = batch["query"], batch["others"]
+    b, s = query.shape[:2]
+    m = others.shape[1]
+    views = net.apply_describe(
+        params, query.reshape(b * s, 1, *query.shape[2:]).astype(jnp.float32)
+    )
+    desc = net.apply_describe(params, others.reshape(b * m, *others.shape[2:]).astype(jnp.float32))
+    views, desc = views.reshape(b, s, -1), desc.reshape(b, m, -1)
+    return turned_lazy_triplet(views, desc[:, :num_pos], desc[:, num_pos:], turn_penalty, **kwargs)
+
+
 def end_to_end_triplet_loss(
     net: Network, params: dict, bev: jax.Array, num_pos: int, negative_grad: bool, **kwargs
 ) -> jax.Array:
@@ -208,11 +225,13 @@ def make_stage2_step(
     train_encoder: bool = False,
     negative_grad: bool = False,
     in_batch_negatives: int = 0,
+    turn_penalty: float | None = None,
 ):
     """The stage-2 step: on cached features ``[B, 1+P+N, h, w, C]``, or with ``train_encoder``
     on BEV grids ``[B, 1+P+N, X, Y, Z]`` (encoder + descriptor trained). With
     ``in_batch_negatives = N > 0`` the batch is ``{"grids": [B, 1+P, ...], "negative": [B, B]}``
-    and each query's N hardest in-batch negatives are used."""
+    and each query's N hardest in-batch negatives are used. With a ``turn_penalty`` the batch
+    is that of :func:`turned_triplet_loss` (the query's turned views)."""
     trainable = stage_trainable(2, train_encoder)
 
     @functools.partial(jax.jit, donate_argnums=0)
@@ -227,6 +246,8 @@ def make_stage2_step(
                 )
             if train_encoder:
                 return end_to_end_triplet_loss(net, params, batch, num_pos, negative_grad, **kwargs)
+            if turn_penalty is not None:
+                return turned_triplet_loss(net, params, batch, num_pos, turn_penalty, **kwargs)
             return triplet_loss(net, params, batch, num_pos, **kwargs)
 
         train, _ = _split(state["params"], trainable)
