@@ -294,3 +294,34 @@ def test_pair_score_bce_prefers_scores_that_match_the_true_overlap():
     wrong = pair_score_bce(jnp.array([0.1, 0.9]), gt_p, gt_p, mask, mask)
     assert float(right) < float(wrong)
     np.testing.assert_allclose(float(right), -np.log(0.9), rtol=1e-5)
+
+
+def test_recall_at_1_with_turned_query_views():
+    """A place driven back to at a right angle: the plain descriptors miss it; a turned view of
+    the query that equals the revisited scan's descriptor finds it, unless its penalty is too
+    high."""
+    from c2f_jax.training.cache import ScanSet
+    from c2f_jax.training.evaluate import recall_at_1
+
+    n = 80
+    positions = np.stack([3.0 * np.arange(n), np.zeros(n)], axis=1)
+    positions[-1] = (1.0, 1.0)  # the last scan, the only revisit, comes back to the first
+    scans = ScanSet(
+        np.zeros((n, 1), np.uint8),
+        (8, 8, 1),
+        np.tile(np.eye(4), (n, 1, 1)),
+        positions,
+        np.arange(n, dtype=np.float64),
+        np.arange(n),
+        np.zeros(n, np.int64),
+        ["loop"],
+    )
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(n, 2, 16))
+    desc /= np.linalg.norm(desc, axis=-1, keepdims=True)
+    desc[-1, 1] = desc[0, 0]
+    desc[-1, 0] = -desc[0, 0]  # as it is, the query looks unlike its place
+    assert recall_at_1(desc[:, 0], scans) == 0.0
+    np.testing.assert_equal(recall_at_1(desc[:, :1], scans), recall_at_1(desc[:, 0], scans))
+    assert recall_at_1(desc, scans, turn_penalty=0.1) == 1.0
+    assert recall_at_1(desc, scans, turn_penalty=5.0) == 0.0
