@@ -9,12 +9,16 @@ precision-recall figures and no Scan Context; the README's tables come from ``ru
     python bench/recall_split.py --k 50 --sequences 00 07
 
 Prints Recall@1 / R@25 / R@1% of AD and Recall@1 / R@1% of CF per sequence and their means, and
-writes ``<out>/recall_split.json``.
+writes ``<out>/recall_split.json`` and, per sequence, ``<out>/runs/<name>/`` with the
+``config.json`` and ``rankings.npz`` that ``bench/revisit_kinds.py`` reads:
+
+    python bench/revisit_kinds.py <out>/runs/*
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -56,9 +60,12 @@ def parse(argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def sequence_recall(config: EvalConfig, sequence=None, progress: bool = True) -> dict:
+def sequence_recall(
+    config: EvalConfig, sequence=None, progress: bool = True, run_dir: Path | None = None
+) -> dict:
     """Recall figures of one sequence (``config`` as for ``evaluate``; ``sequence`` overrides
-    loading), searching only the scans with a revisit."""
+    loading), searching only the scans with a revisit; ``run_dir``: write the searched
+    queries' ``rankings.npz`` and the ``config.json`` there."""
     config = config.resolved()
     sequence = load_sequence(config) if sequence is None else sequence
     if sequence.positions_2d is None:
@@ -70,7 +77,20 @@ def sequence_recall(config: EvalConfig, sequence=None, progress: bool = True) ->
     record = run_sequence(recognizer, sequence, progress, queries=queries)
     out = compute_metrics(record, sequence.positions_2d, config.radius, precision=False)
     out["scans"], out["wall_s"] = len(sequence), time.perf_counter() - start
+    if run_dir is not None:
+        write_rankings(run_dir, config, record)
     return out
+
+
+def write_rankings(folder: Path, config: EvalConfig, record) -> None:
+    """``config.json`` (``{"eval": ..., "recognizer": ...}``) and ``rankings.npz`` (no descriptors)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    saved = {
+        "eval": dataclasses.asdict(config),
+        "recognizer": dataclasses.asdict(record.recognizer),
+    }
+    (folder / "config.json").write_text(json.dumps(saved, indent=2, default=str))
+    np.savez_compressed(folder / "rankings.npz", **record.stacked())
 
 
 def table(runs: dict[str, dict]) -> str:
@@ -98,7 +118,7 @@ def main(argv=None) -> None:
     for seq in args.sequences:
         given = {name: getattr(args, name) for name in EVAL_FIELDS}
         config = EvalConfig(dataset="sim", sequence=seq, **given)
-        runs[seq] = sequence_recall(config, progress=args.progress)
+        runs[seq] = sequence_recall(config, progress=args.progress, run_dir=out / "runs" / seq)
         print(f"{seq}: {runs[seq]['scans']} scans in {runs[seq]['wall_s']:.0f} s", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "recall_split.json").write_text(json.dumps(jsonable({"args": vars(args), "runs": runs})))

@@ -1,5 +1,6 @@
 """bench/recall_split.py: searching only the revisit queries gives the full run's Recall."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 import recall_split  # noqa: E402
+import revisit_kinds  # noqa: E402
 
 TURNED = {"verify_turns": 4, "describe_turns": 2}  # add() encodes fewer views than process()
 
@@ -51,8 +53,10 @@ def test_recall_equals_the_full_evaluation(tmp_path):
         **TURNED,
     )
     with pytest.warns(UserWarning, match="untrained"):
-        _, full = evaluation.evaluate(config, sequence=seq)
-        fast = recall_split.sequence_recall(config, sequence=seq, progress=False)
+        folder, full = evaluation.evaluate(config, sequence=seq)
+        fast = recall_split.sequence_recall(
+            config, sequence=seq, progress=False, run_dir=tmp_path / "split" / "toy"
+        )
     for mode in ("ad", "cf"):
         for key in ("num_revisits", "recall_at_n", "recall_at_1", "recall_at_1pct"):
             assert fast[mode][key] == full["metrics"][mode][key], (mode, key)
@@ -62,3 +66,14 @@ def test_recall_equals_the_full_evaluation(tmp_path):
     np.testing.assert_array_equal(list(fast["k_ablation"].values()), list(ablation.values()))
     assert "operating_point" not in fast
     assert "| mean |" in recall_split.table({"toy": fast})
+
+    saved = json.loads((tmp_path / "split" / "toy" / "config.json").read_text())
+    assert saved["eval"]["k"] == 4 and saved["recognizer"]["verify_turns"] == 4
+    kinds = {}
+    for name, where in (("full", folder), ("split", tmp_path / "split" / "toy")):
+        with np.load(where / "rankings.npz") as f:
+            rankings = {key: f[key] for key in f.files}
+        kinds[name] = revisit_kinds.split_hits(
+            seq.positions_2d, rankings, 10, metrics.RADIUS, 4, 6.0
+        )
+    assert kinds["split"] and kinds["split"] == kinds["full"]
