@@ -61,14 +61,14 @@ flags.DEFINE_integer(
     "select_turns",
     None,
     "Select the k candidates by the nearest of the query's descriptors as it is (1, the paper), "
-    "also turned by 180 degrees (2) or by every quarter turn (4: crossings). "
-    "Default: RecognizerConfig's.",
+    "also turned by 180 degrees (2) or by every quarter turn (4: crossings); needs "
+    "describe_turns=1. Default: RecognizerConfig's (4).",
 )
 flags.DEFINE_float(
     "turn_penalty",
     None,
     "Added to the descriptor distance of a turned query view (select_turns > 1). "
-    "Default: RecognizerConfig's.",
+    "Default: RecognizerConfig's (0.05).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")

@@ -47,11 +47,13 @@ class RecognizerConfig:
     that many turned views, and the query verifies the top ``k`` of both descriptors (the
     second list without the scans already in the first), so up to ``2 k`` pairs. ``candidates``,
     ``distances`` and ``taus`` of a result stay those of the first descriptor.
-    ``select_turns`` (1: the paper): the query is described as it is and turned by 180 degrees
-    (2) or by every quarter turn (4), and a database scan's distance is the smallest over those
-    views, ``turn_penalty`` added for a turned one (:func:`~c2f_jax.retrieval.turned_distance`):
-    crossings and reverse revisits are found by a turned view. The database is unchanged and
-    the views are those ``verify_turns`` encodes, so it costs only the views' descriptors."""
+    ``select_turns`` (default 4; 1: the paper): the query is described as it is and turned by
+    180 degrees (2) or by every quarter turn (4), and a database scan's distance is the smallest
+    over those views, ``turn_penalty`` added for a turned one
+    (:func:`~c2f_jax.retrieval.turned_distance`): crossings and reverse revisits are found by a
+    turned view. The database is unchanged and the views are those ``verify_turns`` encodes, so
+    it costs only the views' descriptors. It compares per-view descriptors, so it needs
+    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass 1)."""
 
     mode: str = "cf"
     k: int = 25
@@ -64,8 +66,8 @@ class RecognizerConfig:
     verify_turns: int = 4
     describe_turns: int = 1
     union_turns: int = 1
-    select_turns: int = 1
-    turn_penalty: float = 0.1
+    select_turns: int = 4
+    turn_penalty: float = 0.05
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -77,11 +79,10 @@ class RecognizerConfig:
         for name in ("verify_turns", "describe_turns", "union_turns", "select_turns"):
             if getattr(self, name) not in TURNS:
                 raise ValueError(f"{name} must be one of {TURNS}, got {getattr(self, name)}")
-        if self.select_turns > 1 and (self.describe_turns > 1 or self.union_turns > 1):
+        if self.select_turns > 1 and self.describe_turns > 1:
             raise ValueError(
-                f"select_turns={self.select_turns} works on the descriptor of the scan as it is: "
-                f"needs describe_turns=1 and union_turns=1, got {self.describe_turns} and "
-                f"{self.union_turns}"
+                f"select_turns={self.select_turns} compares the descriptors of single views: "
+                f"describe_turns={self.describe_turns} needs select_turns=1"
             )
         if not self.turn_penalty >= 0:
             raise ValueError(f"turn_penalty must be >= 0, got {self.turn_penalty}")
@@ -235,7 +236,8 @@ class PlaceRecognizer:
         if config.select_turns > 1 and pooled > 1:
             raise ValueError(
                 f"select_turns={config.select_turns}: the descriptor of config "
-                f"{self.model_config.name!r} already pools {pooled} turned views; use 1"
+                f"{self.model_config.name!r} already pools {pooled} turned views; "
+                f"pass select_turns=1"
             )
         if config.union_turns > 1 and (pooled > 1 or config.mode != "cf"):
             raise ValueError(

@@ -100,7 +100,7 @@ def get_config() -> ml_collections.ConfigDict:
     # > 1: the query is seen turned that many ways and its distance is the smallest over them,
     # + turn_penalty for a turned view (RecognizerConfig.select_turns); 1: the paper
     c.stage2.query_turns = 1
-    c.stage2.turn_penalty = 0.1
+    c.stage2.turn_penalty = 0.05
     c.stage2.log_every = 5
     c.stage2.eval_every = 100
     c.stage2.ckpt_every = 50

@@ -35,6 +35,7 @@ def online(mode: str, storage: str = "float32"):
         storage=storage,
         verify_turns=1,  # the paper: the query as it is
         describe_turns=1,
+        select_turns=1,
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -176,6 +177,7 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
         exclude=4,
         verify_turns=verify_turns,
         describe_turns=describe_turns,
+        select_turns=1,
     )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
@@ -207,7 +209,11 @@ def test_a_pooling_descriptor_refuses_summed_turns():
     desc = dataclasses.replace(net.config.descriptor, turns=2)
     net = Network(net.config.replace(descriptor=desc))
     with pytest.raises(ValueError, match="already pools"):
-        PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig(describe_turns=2))
+        PlaceRecognizer(
+            net, net.init(jax.random.key(0)), RecognizerConfig(describe_turns=2, select_turns=1)
+        )
+    with pytest.raises(ValueError, match="select_turns=1"):
+        PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig())
     with pytest.raises(ValueError, match="describe_turns"):
         RecognizerConfig(describe_turns=3)
 
@@ -226,7 +232,9 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
     )
 
     def descriptor(cloud, turns):
-        rec = PlaceRecognizer(net, params, RecognizerConfig(verify_turns=1, describe_turns=turns))
+        rec = PlaceRecognizer(
+            net, params, RecognizerConfig(verify_turns=1, describe_turns=turns, select_turns=1)
+        )
         return np.asarray(rec.embed(cloud)[1])
 
     np.testing.assert_allclose(
@@ -235,29 +243,41 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
     assert not np.allclose(descriptor(points, 1), descriptor(turned, 1), atol=1e-3)
 
 
-def test_union_verifies_the_top_k_of_both_descriptors():
+@pytest.mark.parametrize("select_turns", [1, 4])
+def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
+    """The first list is the ``select_turns`` selection, the second the top ``k`` of the
+    descriptor summed over 2 views; both are verified in one call."""
     net, params = tiny_network()
-    k = 3
+    k, penalty = 3, 0.05
     cfg = RecognizerConfig(
-        mode="cf", k=k, num_ranked=6, exclude=EXCLUDE, verify_turns=1, union_turns=2
+        mode="cf",
+        k=k,
+        num_ranked=6,
+        exclude=EXCLUDE,
+        verify_turns=1,
+        union_turns=2,
+        select_turns=select_turns,
+        turn_penalty=penalty,
     )
     rec = PlaceRecognizer(net, params, cfg)
     scans = toy()[1]
     results = [rec.process(scan) for scan in scans]
     bev = np.stack([voxelize_scan(s.points, net.config.voxel) for s in scans])
-    views = net.encode_turns(params, bev, 2)
+    views = net.encode_turns(params, bev, 4)
     plain = np.asarray(net.describe_turned(params, views, 1))
     summed = np.asarray(net.describe_turned(params, views, 2))
+    per_view = np.stack([np.asarray(net.describe(params, views[:, t])) for t in range(4)], 1)
     feats = np.asarray(views[:, 0])
     checked = widened = 0
     for i, r in enumerate(results):
         n = i - EXCLUDE
         if n < 2 * k:
             continue
-        first, second = (
-            np.argsort(np.linalg.norm(d[:n] - d[i], axis=1), kind="stable")[:k]
-            for d in (plain, summed)
-        )
+        probes = per_view[i, :select_turns]
+        turned = np.linalg.norm(plain[None, :n] - probes[:, None], axis=-1)
+        turned[1:] += penalty
+        first = np.argsort(turned.min(axis=0), kind="stable")[:k]
+        second = np.argsort(np.linalg.norm(summed[:n] - summed[i], axis=1), kind="stable")[:k]
         assert list(r.candidates[:k]) == list(first)
         union = list(dict.fromkeys([*first, *second]))
         tau = np.asarray(net.verify(params, feats[i], feats[union])[0])
@@ -305,7 +325,6 @@ def test_turned_query_views_find_a_scan_seen_turned():
 def test_select_turns_refuses_summed_descriptors():
     with pytest.raises(ValueError, match="select_turns"):
         RecognizerConfig(select_turns=4, describe_turns=2)
-    with pytest.raises(ValueError, match="select_turns"):
-        RecognizerConfig(select_turns=4, union_turns=4)
+    RecognizerConfig(select_turns=4, union_turns=4)  # the union's second list is apart
     with pytest.raises(ValueError, match="turn_penalty"):
         RecognizerConfig(turn_penalty=-0.1)

@@ -21,6 +21,8 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         verify_turns=2,
         describe_turns=2,
         union_turns=1,
+        select_turns=1,
+        turn_penalty=0.05,
         out=tmp_path,
     )
     return argparse.Namespace(**{**base, **changes})
@@ -57,6 +59,8 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"verify_turns": 1},
         {"describe_turns": 1},
         {"union_turns": 4},
+        {"select_turns": 4},
+        {"turn_penalty": 0.1},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
