@@ -125,6 +125,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage3.rank_queries = 2  # lists per step
     c.stage3.rank_candidates = 12  # of each list's rank_pool, drawn at random with a positive
     c.stage3.rank_pool = 25
+    # lists selected as RecognizerConfig.select_turns / turn_penalty select (1: the query as it is)
+    c.stage3.rank_select_turns = 1
+    c.stage3.rank_turn_penalty = 0.05
     c.stage3.rank_val_queries = 150
     c.stage3.val_pairs = 96
     c.stage3.log_every = 10

@@ -19,6 +19,8 @@ from c2f_jax.training.ranking import (
     candidate_lists,
     choice_recall,
     choose_subset,
+    revisit_queries,
+    turned_probes,
 )
 
 TINY = get_config("tiny")
@@ -53,6 +55,32 @@ def test_lists_follow_the_evaluation_protocol(scans, ranked):
     xy = [scans.positions[scans.seq == s][:, :2] for s in np.unique(scans.seq)]
     revisit_queries = sum(int(metrics.revisits(p).sum()) for p in xy)
     assert 0 < len(lists.queries) <= revisit_queries and not lists.injected.any()
+
+
+def test_turned_lists_select_by_the_nearest_view(scans, ranked):
+    """With probes, a list is the top k of the smallest distance over the query's views,
+    ``turn_penalty`` added for a turned one; one view per query gives the plain lists."""
+    net, params, desc, _ = ranked
+    queries = revisit_queries(scans)
+    probes = turned_probes(net, params, scans, queries, desc, 4)
+    assert probes.shape == (len(queries), 4, desc.shape[1])
+    np.testing.assert_array_equal(probes[:, 0], desc[queries])
+    assert not np.allclose(probes[:, 1], probes[:, 0], atol=1e-3)
+    plain = candidate_lists(desc, scans, k=6)
+    alone = candidate_lists(desc, scans, k=6, probes=(queries, probes[:, :1]), turn_penalty=9.0)
+    np.testing.assert_array_equal(alone.candidates, plain.candidates)
+    penalty = 0.02
+    lists = candidate_lists(desc, scans, k=6, probes=(queries, probes), turn_penalty=penalty)
+    row_of = {int(q): r for r, q in enumerate(queries)}
+    for q, cands in zip(lists.queries, lists.candidates):
+        same = np.flatnonzero(scans.seq == scans.seq[q])
+        database = same[same < q - metrics.EXCLUDE]
+        views = probes[row_of[int(q)]]
+        dist = np.linalg.norm(desc[database][None] - views[:, None], axis=-1)
+        dist[1:] += penalty
+        np.testing.assert_array_equal(cands, database[np.argsort(dist.min(0), kind="stable")[:6]])
+    changed = sum(not np.array_equal(a, b) for a, b in zip(lists.candidates, plain.candidates))
+    assert np.array_equal(lists.queries, plain.queries) and changed > 0
 
 
 def test_injected_lists_hold_a_positive_and_a_negative(scans, ranked):

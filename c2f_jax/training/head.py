@@ -33,7 +33,13 @@ from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
 from c2f_jax.training.evaluate import bev_descriptors, descriptors, encode_set
 from c2f_jax.training.metrics_log import MetricsLog
-from c2f_jax.training.ranking import RankingData, candidate_lists, choice_recall
+from c2f_jax.training.ranking import (
+    RankingData,
+    candidate_lists,
+    choice_recall,
+    revisit_queries,
+    turned_probes,
+)
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose, yaw_matrix
 
 
@@ -251,9 +257,9 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     on ``stage3.rank_val_queries`` validation queries, the selection metric)."""
     c = config.stage3
     (scans, pairs), (val_scans, val_pairs) = train, val
-    lists = candidate_lists(pairs.descriptors(net, params), scans, c.rank_pool, inject=True)
+    lists = _lists(net, params, scans, pairs, c, inject=True)
     rank = RankingData(net, params, scans, pairs.feats, lists)
-    val_lists = candidate_lists(val_pairs.descriptors(net, params), val_scans, c.rank_pool)
+    val_lists = _lists(net, params, val_scans, val_pairs, c, inject=False)
     val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists)
     rows = step_rng(config.seed, 108, 0).permutation(len(val_rank))[: c.rank_val_queries]
     print(
@@ -271,3 +277,26 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
         return {**validate(state), "choice_r1": choice_recall(net, state["params"], val_rank, rows)}
 
     return ranked_batch, ranked_validate
+
+
+def _lists(net, params, scans, pairs, c, inject: bool):
+    """Candidate lists as the pipeline selects them: ``stage3.rank_select_turns`` query views
+    (1: the scan as it is), ``stage3.rank_turn_penalty`` added for a turned one."""
+    desc = pairs.descriptors(net, params)
+    turns, probes = c.get("rank_select_turns", 1), None
+    if turns > 1:
+        if net.config.descriptor.turns > 1:
+            raise ValueError(
+                f"stage3.rank_select_turns={turns} needs a descriptor that pools no turns "
+                f"(descriptor.turns={net.config.descriptor.turns}); use 1"
+            )
+        queries = revisit_queries(scans)
+        probes = (queries, turned_probes(net, params, scans, queries, desc, turns))
+    return candidate_lists(
+        desc,
+        scans,
+        c.rank_pool,
+        inject=inject,
+        probes=probes,
+        turn_penalty=c.get("rank_turn_penalty", 0.0),
+    )

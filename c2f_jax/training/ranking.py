@@ -8,7 +8,8 @@ the training split, the taus of a subset of their candidates, as the pipeline co
 are pushed to rank the candidates within 10 m above the others.
 
 Candidate lists follow the evaluation protocol (:func:`candidate_lists`): the database of a
-query is its own sequence up to ``exclude_frames`` source frames earlier.
+query is its own sequence up to ``exclude_frames`` source frames earlier; with
+``stage3.rank_select_turns`` they are selected as ``RecognizerConfig.select_turns`` selects.
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ from typing import NamedTuple
 import numpy as np
 
 from c2f_jax import metrics
+from c2f_jax.descriptor import quarter_turns
 from c2f_jax.model import Network
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
-from c2f_jax.training.evaluate import encode_set, window_scans
+from c2f_jax.training.evaluate import descriptors, encode_set, window_scans
 
 TURNS = 4
 
@@ -35,6 +37,31 @@ class CandidateLists(NamedTuple):
     injected: np.ndarray  # [Q] bool: the last candidate is the nearest scan, put in by hand
 
 
+def revisit_queries(
+    scans: ScanSet, exclude_frames: int = metrics.EXCLUDE, radius: float = metrics.RADIUS
+) -> np.ndarray:
+    """``[Q]`` indices of the scans with a revisit in their own sequence's database."""
+    out = []
+    for s in np.unique(scans.seq):
+        idx = np.flatnonzero(scans.seq == s)
+        ex = window_scans(scans.frames[idx], exclude_frames)
+        out.append(idx[metrics.revisits(scans.positions[idx][:, :2], exclude=ex, radius=radius)])
+    return np.concatenate(out)
+
+
+def turned_probes(
+    net: Network, params, scans: ScanSet, queries: np.ndarray, desc: np.ndarray, turns: int
+) -> np.ndarray:
+    """``[Q, turns, D]`` descriptors of the ``queries`` turned by ``quarter_turns(turns)``, as
+    ``RecognizerConfig.select_turns`` describes a query (view 0: ``desc`` as it is)."""
+    views = [desc[queries]]
+    subset = scans.subset(queries)
+    for turn in quarter_turns(turns)[1:]:
+        feats, _ = encode_set(net, params, subset, turn=turn)
+        views.append(descriptors(net, params, feats[:, None]))
+    return np.stack(views, axis=1)
+
+
 def candidate_lists(
     desc: np.ndarray,
     scans: ScanSet,
@@ -42,13 +69,19 @@ def candidate_lists(
     exclude_frames: int = metrics.EXCLUDE,
     radius: float = metrics.RADIUS,
     inject: bool = False,
+    probes: tuple[np.ndarray, np.ndarray] | None = None,
+    turn_penalty: float = 0.0,
 ) -> CandidateLists:
     """The candidate lists of every revisit query of ``scans`` (descriptors ``desc [N, D]``).
 
     With ``inject``, a list with no candidate within ``radius`` gets the nearest database scan
     in its last place, and lists whose candidates are all positive are dropped: the lists that
     teach the choice. Without it, every revisit query is kept as the pipeline would see it.
+    ``probes = (queries [Q], views [Q, S, D])`` (:func:`turned_probes`): those queries select
+    by the nearest of their views, ``turn_penalty`` added for a turned one, as the pipeline's
+    ``select_turns`` does.
     """
+    probe_of = {} if probes is None else dict(zip(probes[0].tolist(), probes[1]))
     queries, cands, pos, injected = [], [], [], []
     for s in np.unique(scans.seq):
         idx = np.flatnonzero(scans.seq == s)
@@ -56,7 +89,11 @@ def candidate_lists(
         ex = window_scans(scans.frames[idx], exclude_frames)
         for q in np.flatnonzero(metrics.revisits(xy, exclude=ex, radius=radius)):
             near = np.linalg.norm(xy[: q - ex] - xy[q], axis=1)
-            top = np.argsort(np.sum((desc[idx[: q - ex]] - desc[idx[q]]) ** 2, axis=1))[:k]
+            database = desc[idx[: q - ex]]
+            views = probe_of.get(int(idx[q]), desc[idx[q]][None])
+            dist = np.linalg.norm(database[None] - views[:, None], axis=-1)
+            dist[1:] += turn_penalty
+            top = np.argsort(dist.min(axis=0), kind="stable")[:k]
             ok = near[top] < radius
             added = False
             if inject:
