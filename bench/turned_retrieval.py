@@ -39,6 +39,7 @@ from c2f_jax.training.evaluate import window_scans
 from c2f_jax.voxelize import voxelize_scan
 
 SEQUENCES = ("00", "02", "05", "06", "07")
+_turned_distance = jax.jit(turned_distance)  # compiled once per view count and database size
 VALIDATION = "sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910"
 
 
@@ -110,10 +111,9 @@ def candidates(
     else:
         q_views = desc if method == "min" else desc[:, :1]
         db = desc[:, 0]
-    distance = jax.jit(turned_distance)
     out = np.full((len(queries), k), -1)
     for row, q in enumerate(queries):
-        dist = np.asarray(distance(q_views[q], db, penalty))[: q - exclude]
+        dist = np.asarray(_turned_distance(q_views[q], db, penalty))[: q - exclude]
         top = np.argsort(dist, kind="stable")[:k]
         out[row, : len(top)] = top
     return out

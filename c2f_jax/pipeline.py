@@ -317,9 +317,9 @@ class PlaceRecognizer:
         turns = self.config.select_turns
         if turns == 1:
             return {**keys, "probe": keys["desc"]}
-        chosen = views[:: self._turns // turns]
-        probe = _timed(timings, "describe", self.network.describe, self.params, chosen)
-        return {**keys, "probe": probe}
+        step = self._turns // turns
+        turned = _timed(timings, "describe", self.network.describe, self.params, views[step::step])
+        return {**keys, "probe": jnp.concatenate([keys["desc"][None], turned])}
 
     def _insert(self, feat, keys, timings) -> int:
         entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)

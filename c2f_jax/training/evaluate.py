@@ -102,6 +102,30 @@ def window_scans(frames: np.ndarray, exclude_frames: int) -> int:
     return max(1, exclude_frames // stride)
 
 
+def sequence_revisits(
+    scans: ScanSet, exclude_frames: int = metrics.EXCLUDE, radius: float = metrics.RADIUS
+):
+    """Per sequence of ``scans``: ``(idx [n], exclude, queries)``, its scans' indices, the
+    exclusion window in scans (:func:`window_scans`) and the positions in ``idx`` of the
+    queries with a revisit (:func:`~c2f_jax.metrics.revisits`)."""
+    for s in np.unique(scans.seq):
+        idx = np.flatnonzero(scans.seq == s)
+        exclude = window_scans(scans.frames[idx], exclude_frames)
+        has = metrics.revisits(scans.positions[idx], exclude=exclude, radius=radius)
+        yield idx, exclude, np.flatnonzero(has)
+
+
+def nearest_view_distance(
+    views: np.ndarray, database: np.ndarray, turn_penalty: float = 0.0
+) -> np.ndarray:
+    """``[M]`` Euclidean distance of each row of ``database`` ``[M, D]`` to the nearest of a
+    query's ``views`` ``[S, D]`` (view 0: as it is), ``turn_penalty`` added for views 1..S-1:
+    the numpy form of :func:`~c2f_jax.retrieval.turned_distance`."""
+    dist = np.linalg.norm(database[None] - views[:, None], axis=-1)
+    dist[1:] += turn_penalty
+    return dist.min(axis=0)
+
+
 def recall_at_1(
     desc: np.ndarray,
     scans: ScanSet,
@@ -119,20 +143,18 @@ def recall_at_1(
     """
     views = desc if desc.ndim == 3 else desc[:, None]
     hits, counted = 0, 0
-    for s in np.unique(scans.seq):
-        idx = np.flatnonzero(scans.seq == s)
-        frames, pos, d = scans.frames[idx], scans.positions[idx], views[idx]
-        exclude = window_scans(frames, exclude_frames)
-        has = metrics.revisits(pos, exclude=exclude, radius=radius)
-        queries = np.flatnonzero(has)
+    for idx, exclude, queries in sequence_revisits(scans, exclude_frames, radius):
         if len(queries) == 0:
             continue
-        best = np.empty(len(queries), np.int64)
-        for n, q in enumerate(queries):
-            dist = np.linalg.norm(d[: q - exclude, None, 0] - d[q][None], axis=-1)
-            dist[:, 1:] += turn_penalty
-            best[n] = int(np.argmin(dist.min(axis=1)))
-        correct = metrics.match_correct(pos, queries, best[:, None], radius=radius)
+        d = views[idx]
+        best = np.array(
+            [
+                np.argmin(nearest_view_distance(d[q], d[: q - exclude, 0], turn_penalty))
+                for q in queries
+            ],
+            np.int64,
+        )
+        correct = metrics.match_correct(scans.positions[idx], queries, best[:, None], radius=radius)
         hits += int(correct.sum())
         counted += len(queries)
     return float(hits / counted) if counted else float("nan")

@@ -23,7 +23,12 @@ from c2f_jax.descriptor import quarter_turns
 from c2f_jax.model import Network
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
-from c2f_jax.training.evaluate import descriptors, encode_set, window_scans
+from c2f_jax.training.evaluate import (
+    descriptors,
+    encode_set,
+    nearest_view_distance,
+    sequence_revisits,
+)
 
 TURNS = 4
 
@@ -41,12 +46,8 @@ def revisit_queries(
     scans: ScanSet, exclude_frames: int = metrics.EXCLUDE, radius: float = metrics.RADIUS
 ) -> np.ndarray:
     """``[Q]`` indices of the scans with a revisit in their own sequence's database."""
-    out = []
-    for s in np.unique(scans.seq):
-        idx = np.flatnonzero(scans.seq == s)
-        ex = window_scans(scans.frames[idx], exclude_frames)
-        out.append(idx[metrics.revisits(scans.positions[idx][:, :2], exclude=ex, radius=radius)])
-    return np.concatenate(out)
+    found = sequence_revisits(scans, exclude_frames, radius)
+    return np.concatenate([idx[queries] for idx, _, queries in found])
 
 
 def turned_probes(
@@ -83,17 +84,13 @@ def candidate_lists(
     """
     probe_of = {} if probes is None else dict(zip(probes[0].tolist(), probes[1]))
     queries, cands, pos, injected = [], [], [], []
-    for s in np.unique(scans.seq):
-        idx = np.flatnonzero(scans.seq == s)
-        xy = scans.positions[idx][:, :2]
-        ex = window_scans(scans.frames[idx], exclude_frames)
-        for q in np.flatnonzero(metrics.revisits(xy, exclude=ex, radius=radius)):
+    for idx, ex, revisits in sequence_revisits(scans, exclude_frames, radius):
+        xy = scans.positions[idx]
+        for q in revisits:
             near = np.linalg.norm(xy[: q - ex] - xy[q], axis=1)
-            database = desc[idx[: q - ex]]
             views = probe_of.get(int(idx[q]), desc[idx[q]][None])
-            dist = np.linalg.norm(database[None] - views[:, None], axis=-1)
-            dist[1:] += turn_penalty
-            top = np.argsort(dist.min(axis=0), kind="stable")[:k]
+            dist = nearest_view_distance(views, desc[idx[: q - ex]], turn_penalty)
+            top = np.argsort(dist, kind="stable")[:k]
             ok = near[top] < radius
             added = False
             if inject:
