@@ -70,6 +70,13 @@ flags.DEFINE_float(
     "Added to the descriptor distance of a turned query view (select_turns > 1). "
     "Default: RecognizerConfig's (0.05).",
 )
+flags.DEFINE_list(
+    "shifts",
+    None,
+    "Metres (comma-separated) by which the query's sensor is moved along its x axis for more "
+    "views, selected and verified like the turned ones; empty: none (the paper). Default: "
+    "RecognizerConfig's (-4,4).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")
@@ -85,6 +92,11 @@ def main(argv):
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
     given = {name: getattr(_F, name) for name in fields if name in _F}
+    if given.get("shifts") is not None:
+        try:
+            given["shifts"] = tuple(float(s) for s in given["shifts"])
+        except ValueError:
+            sys.exit(f"evaluate.py: --shifts takes metres, got {','.join(given['shifts'])!r}")
     config = EvalConfig(**{k: v for k, v in given.items() if v is not None})
     try:
         folder, result = evaluate(config)

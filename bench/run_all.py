@@ -65,7 +65,19 @@ TURN_OPTIONS = {
     "select_turns": "query views whose nearest descriptor distance selects the K candidates "
     "(1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
     "turn_penalty": "added to the descriptor distance of a turned query view (--select-turns > 1)",
+    "shifts": "metres the query's sensor is moved along its x axis for more views, selected "
+    "and verified (none: the paper; write --shifts=-4,4)",
 }
+
+
+def metres(text: str) -> tuple[float, ...]:
+    """``"-4,4"`` -> ``(-4.0, 4.0)``; ``""`` or ``"none"`` -> ``()``."""
+    if text.strip().lower() in ("", "none"):
+        return ()
+    try:
+        return tuple(float(s) for s in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated metres, got {text!r}") from None
 
 
 def add_turn_options(parser: argparse.ArgumentParser) -> None:
@@ -73,7 +85,9 @@ def add_turn_options(parser: argparse.ArgumentParser) -> None:
     for name, text in TURN_OPTIONS.items():
         flag = "--" + name.replace("_", "-")
         default = getattr(RecognizerConfig, name)
-        if isinstance(default, float):
+        if isinstance(default, tuple):
+            parser.add_argument(flag, type=metres, default=default, help=text)
+        elif isinstance(default, float):
             parser.add_argument(flag, type=float, default=default, help=text)
         else:
             parser.add_argument(flag, type=int, default=default, choices=TURNS, help=text)
@@ -169,7 +183,7 @@ def evaluate_sequence(args, checkpoint: str, model: str | None, seq: str) -> dic
     saved = args.out / "done" / f"{seq}.json"
     if saved.exists():
         run = json.loads(saved.read_text())
-        if run.get("key") == key:
+        if run.get("key") == jsonable(key):
             print(f"{seq}: reusing the finished result in {saved}")
             run["runtime_rows"] = runtime_rows(run["runtime"])
             return run

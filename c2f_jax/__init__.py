@@ -18,7 +18,7 @@ from c2f_jax._version import __version__
 from c2f_jax.config import ModelConfig, VoxelConfig, get_config
 from c2f_jax.model import Network
 from c2f_jax.retrieval import select_candidates
-from c2f_jax.voxelize import pad_points, voxelize, voxelize_scan
+from c2f_jax.voxelize import pad_points, voxelize, voxelize_scan, voxelize_shifted
 
 _LAZY = {
     "load_pretrained": ("c2f_jax.training.checkpointing", "load_pretrained"),
@@ -39,6 +39,7 @@ __all__ = [
     "select_candidates",
     "voxelize",
     "voxelize_scan",
+    "voxelize_shifted",
 ]
 
 

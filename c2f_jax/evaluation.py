@@ -54,8 +54,10 @@ class EvalConfig:
     ``verify_turns``: views of the query the overlap head verifies; ``describe_turns``: views
     whose descriptors are summed into each scan's descriptor; ``union_turns``: also verify the
     top ``k`` of the descriptor summed over that many views; ``select_turns``: query views whose
-    nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one
-    (see :class:`~c2f_jax.pipeline.RecognizerConfig`; 1 is the paper's, for each).
+    nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
+    ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
+    and verified (see :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each
+    ``*_turns`` and no shifts).
     """
 
     dataset: str = "sim"
@@ -76,6 +78,7 @@ class EvalConfig:
     union_turns: int = RecognizerConfig.union_turns
     select_turns: int = RecognizerConfig.select_turns
     turn_penalty: float = RecognizerConfig.turn_penalty
+    shifts: tuple[float, ...] = RecognizerConfig.shifts
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -389,6 +392,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         union_turns=config.union_turns,
         select_turns=config.select_turns,
         turn_penalty=config.turn_penalty,
+        shifts=tuple(config.shifts),
     )
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from c2f_jax.compact import FORMATS as STORAGE_FORMATS
 from c2f_jax.compact import compress
 from c2f_jax.config import TURNS
-from c2f_jax.voxelize import voxelize_scan
+from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
 MODES = ("ad", "cf", "exhaustive")
 STAGES = ("voxelize", "encode", "describe", "select", "verify", "prepare")
@@ -53,7 +53,15 @@ class RecognizerConfig:
     (:func:`~c2f_jax.retrieval.turned_distance`): crossings and reverse revisits are found by a
     turned view. The database is unchanged and the views are those ``verify_turns`` encodes, so
     it costs only the views' descriptors. It compares per-view descriptors, so it needs
-    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass 1)."""
+    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass 1).
+    ``shifts`` (metres, default ``(-4, 4)``; ``()``: the paper): the query is also voxelized as
+    seen from its sensor moved that far along its own x axis (back, forward), heading
+    unchanged. Those views' descriptors join the selection (no penalty) and the overlap head
+    verifies them too (each candidate keeps its best tau over all the query's views), so a
+    database scan a few metres behind or ahead on the same road, which the descriptor and the
+    head place far apart, is compared from nearly its own viewpoint. Each shift costs one
+    voxelization, encoder pass and descriptor and ``k`` more pair verifications; it needs
+    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``)."""
 
     mode: str = "cf"
     k: int = 25
@@ -68,8 +76,13 @@ class RecognizerConfig:
     union_turns: int = 1
     select_turns: int = 4
     turn_penalty: float = 0.05
+    shifts: tuple[float, ...] = (-4.0, 4.0)
 
     def __post_init__(self):
+        shifts = tuple(float(s) for s in np.atleast_1d(np.asarray(self.shifts, np.float64)))
+        if not all(np.isfinite(shifts)):
+            raise ValueError(f"shifts must be finite metres, got {self.shifts}")
+        object.__setattr__(self, "shifts", shifts)
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.k < 1 or self.num_ranked < 1 or self.exclude < 0 or self.chunk < 1:
@@ -83,6 +96,11 @@ class RecognizerConfig:
             raise ValueError(
                 f"select_turns={self.select_turns} compares the descriptors of single views: "
                 f"describe_turns={self.describe_turns} needs select_turns=1"
+            )
+        if shifts and self.describe_turns > 1:
+            raise ValueError(
+                f"shifts={shifts} compares the descriptors of single views: "
+                f"describe_turns={self.describe_turns} needs shifts=()"
             )
         if not self.turn_penalty >= 0:
             raise ValueError(f"turn_penalty must be >= 0, got {self.turn_penalty}")
@@ -239,6 +257,11 @@ class PlaceRecognizer:
                 f"{self.model_config.name!r} already pools {pooled} turned views; "
                 f"pass select_turns=1"
             )
+        if config.shifts and pooled > 1:
+            raise ValueError(
+                f"shifts={config.shifts}: the descriptor of config {self.model_config.name!r} "
+                f"pools {pooled} turned views; pass shifts=()"
+            )
         if config.union_turns > 1 and (pooled > 1 or config.mode != "cf"):
             raise ValueError(
                 f"union_turns={config.union_turns} needs mode 'cf' and a descriptor config "
@@ -248,6 +271,7 @@ class PlaceRecognizer:
         self._turns = max(self._insert_turns, config.verify_turns, config.select_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
+        self._offsets = np.array([(s, 0.0) for s in config.shifts], np.float32).reshape(-1, 2)
 
     def __len__(self) -> int:
         return self._store.size
@@ -287,6 +311,25 @@ class PlaceRecognizer:
             keys["union"] = union[0]
         return views, keys
 
+    def shifted_views(self, scan, timings: dict[str, float] | None = None):
+        """``[S, h, w, C]`` BEV features of a scan seen from its sensor moved by each of
+        ``config.shifts`` along its x axis (``S = 0``: an empty array)."""
+        timings = {} if timings is None else timings
+        if not self.config.shifts:
+            return jnp.zeros((0, *self.model_config.feature_shape), jnp.float32)
+        points = getattr(scan, "points", scan)
+        source = str(getattr(scan, "source", "scan"))
+        bevs = _timed(
+            timings,
+            "voxelize",
+            voxelize_scan_shifted,
+            points,
+            self._offsets,
+            self.model_config.voxel,
+            source,
+        )
+        return _timed(timings, "encode", self.network.encode, self.params, bevs)
+
     def add(self, scan) -> int:
         """Insert a scan without searching; returns its database index. Encodes only the views
         the descriptor needs (not the query views of ``verify_turns``)."""
@@ -297,37 +340,50 @@ class PlaceRecognizer:
         """Search the database without inserting (``exclude`` newest scans skipped)."""
         timings: dict[str, float] = {}
         views, keys = self._embed(scan, timings)
+        shifted = self.shifted_views(scan, timings)
         exclude = self.config.exclude if exclude is None else exclude
-        keys = self._with_probe(views, keys, timings)
-        return self._search(views, keys, len(self), len(self) - exclude, timings)
+        keys = self._with_probe(views, shifted, keys, timings)
+        query_views = self._query_views(views, shifted)
+        return self._search(query_views, keys, len(self), len(self) - exclude, timings)
 
     def process(self, scan) -> QueryResult:
         """Online step: query the scan against ``[0, len - exclude)``, then insert it."""
         timings: dict[str, float] = {}
         views, keys = self._embed(scan, timings)
+        shifted = self.shifted_views(scan, timings)
         index = len(self)
-        probed = self._with_probe(views, keys, timings)
-        result = self._search(views, probed, index, index - self.config.exclude, timings)
+        probed = self._with_probe(views, shifted, keys, timings)
+        query_views = self._query_views(views, shifted)
+        result = self._search(query_views, probed, index, index - self.config.exclude, timings)
         self._insert(views[0], keys, timings)
         return result
 
-    def _with_probe(self, views, keys, timings) -> dict:
-        """``keys`` + ``"probe"``: the query descriptor(s) the selection compares, ``[D]`` or
-        ``[S, D]`` for the ``S = select_turns`` views (not stored in the database)."""
-        turns = self.config.select_turns
-        if turns == 1:
-            return {**keys, "probe": keys["desc"]}
-        step = self._turns // turns
-        turned = _timed(timings, "describe", self.network.describe, self.params, views[step::step])
-        return {**keys, "probe": jnp.concatenate([keys["desc"][None], turned])}
+    def _query_views(self, views, shifted):
+        """The views the overlap head verifies: ``verify_turns`` turned ones, then the shifted."""
+        return jnp.concatenate([views[:: self._turns // self.config.verify_turns], shifted])
+
+    def _with_probe(self, views, shifted, keys, timings) -> dict:
+        """``keys`` + ``"probe"``, the query descriptors the selection compares (``[V, D]``: as
+        it is, the other ``select_turns`` views, the shifted views; not stored in the database),
+        and ``"penalty"`` ``[V]``, added to each view's distance."""
+        step = self._turns // self.config.select_turns
+        extra = jnp.concatenate([views[step::step], shifted])
+        probe = keys["desc"][None]
+        if len(extra):
+            described = _timed(timings, "describe", self.network.describe, self.params, extra)
+            probe = jnp.concatenate([probe, described])
+        turned = self.config.select_turns - 1
+        penalty = np.zeros(len(probe), np.float32)
+        penalty[1 : 1 + turned] = self.config.turn_penalty
+        return {**keys, "probe": probe, "penalty": jnp.asarray(penalty)}
 
     def _insert(self, feat, keys, timings) -> int:
         entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
         return self._store.append({**keys, "entry": entry})
 
-    def _search(self, views, keys, index: int, num_database: int, timings) -> QueryResult:
+    def _search(self, feat, keys, index: int, num_database: int, timings) -> QueryResult:
+        """``feat`` ``[V, h, w, C]``: the query views the overlap head verifies."""
         cfg = self.config
-        feat = views[:: self._turns // cfg.verify_turns]
         num_database = max(0, num_database)
         if num_database == 0:
             empty_i, empty_f = np.full(0, -1), np.full(0, np.nan)
@@ -343,7 +399,7 @@ class PlaceRecognizer:
             db["desc"],
             num_database,
             cfg.depth,
-            cfg.turn_penalty,
+            keys["penalty"],
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
         taus = np.full(len(idx), np.nan)

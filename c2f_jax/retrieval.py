@@ -9,14 +9,17 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def turned_distance(query_views: jax.Array, db_desc: jax.Array, turn_penalty: float) -> jax.Array:
+def turned_distance(query_views: jax.Array, db_desc: jax.Array, turn_penalty) -> jax.Array:
     """``[M]`` distance of each row of ``db_desc`` ``[M, D]`` to the nearest of the query's views
-    ``[T, D]`` (view 0: the scan as it is), ``turn_penalty`` added for views ``1 .. T-1``."""
+    ``[T, D]`` (view 0: the scan as it is) plus that view's penalty: ``turn_penalty`` for views
+    ``1 .. T-1`` (a scalar), or ``turn_penalty[t]`` for view ``t`` (a ``[T]`` array)."""
     q = query_views.astype(jnp.float32)
     db = db_desc.astype(jnp.float32)
     sq = jnp.sum(q * q, axis=-1)[:, None] + jnp.sum(db * db, axis=-1)[None] - 2.0 * (q @ db.T)
     dist = jnp.sqrt(jnp.maximum(sq, 0.0))
-    penalty = jnp.where(jnp.arange(q.shape[0]) > 0, turn_penalty, 0.0)
+    penalty = jnp.asarray(turn_penalty, jnp.float32)
+    if penalty.ndim == 0:
+        penalty = jnp.where(jnp.arange(q.shape[0]) > 0, penalty, 0.0)
     return jnp.min(dist + penalty[:, None], axis=0)
 
 
@@ -33,10 +36,11 @@ def select_candidates(
     db_desc: jax.Array,
     k: int,
     valid: jax.Array | None = None,
-    turn_penalty: float = 0.0,
+    turn_penalty=0.0,
 ) -> tuple[jax.Array, jax.Array]:
     """Top-``k`` nearest rows of ``db_desc`` ``[M, D]`` to ``query_desc`` ``[D]``, or to the
-    nearest of a query's turned views ``[T, D]`` (:func:`turned_distance`, ``turn_penalty``).
+    nearest of a query's views ``[T, D]`` (:func:`turned_distance`; ``turn_penalty`` a scalar
+    for views ``1 .. T-1`` or one per view ``[T]``).
 
     ``valid`` ``[M]`` bool marks selectable rows (e.g. False for unfilled slots and the scans
     too recent to count as a revisit). Returns ``(idx [k] int32, dist [k] float32)`` sorted by
@@ -63,7 +67,12 @@ def select_candidates(
         )
         valid = jnp.concatenate([valid, jnp.zeros((k - m,), bool)])
     views = jnp.atleast_2d(jnp.asarray(query_desc))
-    return _select(views, jnp.asarray(db_desc), valid, k, jnp.float32(turn_penalty))
+    penalty = jnp.asarray(turn_penalty, jnp.float32)
+    if penalty.ndim == 1 and penalty.shape[0] != views.shape[0]:
+        raise ValueError(
+            f"select_candidates: {views.shape[0]} query views but {penalty.shape[0]} penalties"
+        )
+    return _select(views, jnp.asarray(db_desc), valid, k, penalty)
 
 
 def before(query_index: int, size: int, exclude_recent: int = 50) -> np.ndarray:

@@ -54,6 +54,21 @@ def voxelize(
     return grid.reshape(config.shape)
 
 
+@functools.partial(jax.jit, static_argnames=("config", "dtype"))
+def voxelize_shifted(
+    points: jax.Array,
+    mask: jax.Array,
+    offsets: jax.Array,
+    config: VoxelConfig = PAPER_GRID,
+    dtype=jnp.uint8,
+) -> jax.Array:
+    """BEVs ``[S, X, Y, Z]`` of ``points`` ``[N, 3]`` seen from the sensor moved by each of
+    ``offsets`` ``[S, 2]`` (metres along its own x and y, heading unchanged): the grid of
+    ``points - (dx, dy, 0)``. Moving by a whole number of cells shifts the grid by as many."""
+    moves = jnp.pad(jnp.asarray(offsets, jnp.float32), ((0, 0), (0, 1)))
+    return jax.vmap(lambda move: voxelize(points - move, mask, config, dtype))(moves)
+
+
 def voxelize_numpy(points: np.ndarray, config: VoxelConfig = PAPER_GRID) -> np.ndarray:
     """Straightforward numpy reference of :func:`voxelize` for ``points`` ``[N, 3]``."""
     points = np.asarray(points, dtype=np.float32)
@@ -108,3 +123,14 @@ def voxelize_scan(
     """Host convenience: clean, pad and voxelize one scan ``[N, >=3]`` -> ``[X, Y, Z]`` uint8."""
     padded = pad_points(points, source=source)
     return voxelize(jnp.asarray(padded.points), jnp.asarray(padded.mask), config)
+
+
+def voxelize_scan_shifted(
+    points: np.ndarray, offsets, config: VoxelConfig = PAPER_GRID, source: str = "scan"
+) -> jax.Array:
+    """Host convenience: :func:`voxelize_shifted` of one scan ``[N, >=3]`` -> ``[S, X, Y, Z]``."""
+    offsets = np.asarray(offsets, np.float32).reshape(-1, 2)
+    padded = pad_points(points, source=source)
+    return voxelize_shifted(
+        jnp.asarray(padded.points), jnp.asarray(padded.mask), jnp.asarray(offsets), config
+    )

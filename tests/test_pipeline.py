@@ -36,6 +36,7 @@ def online(mode: str, storage: str = "float32"):
         verify_turns=1,  # the paper: the query as it is
         describe_turns=1,
         select_turns=1,
+        shifts=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -178,6 +179,7 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
         verify_turns=verify_turns,
         describe_turns=describe_turns,
         select_turns=1,
+        shifts=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
@@ -210,10 +212,14 @@ def test_a_pooling_descriptor_refuses_summed_turns():
     net = Network(net.config.replace(descriptor=desc))
     with pytest.raises(ValueError, match="already pools"):
         PlaceRecognizer(
-            net, net.init(jax.random.key(0)), RecognizerConfig(describe_turns=2, select_turns=1)
+            net,
+            net.init(jax.random.key(0)),
+            RecognizerConfig(describe_turns=2, select_turns=1, shifts=()),
         )
     with pytest.raises(ValueError, match="select_turns=1"):
         PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig())
+    with pytest.raises(ValueError, match="shifts=()"):
+        PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig(select_turns=1))
     with pytest.raises(ValueError, match="describe_turns"):
         RecognizerConfig(describe_turns=3)
 
@@ -233,7 +239,9 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
 
     def descriptor(cloud, turns):
         rec = PlaceRecognizer(
-            net, params, RecognizerConfig(verify_turns=1, describe_turns=turns, select_turns=1)
+            net,
+            params,
+            RecognizerConfig(verify_turns=1, describe_turns=turns, select_turns=1, shifts=()),
         )
         return np.asarray(rec.embed(cloud)[1])
 
@@ -258,6 +266,7 @@ def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
         union_turns=2,
         select_turns=select_turns,
         turn_penalty=penalty,
+        shifts=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     scans = toy()[1]
@@ -308,7 +317,7 @@ def test_turned_query_views_find_a_scan_seen_turned():
     turned[:, 0], turned[:, 1] = -points[:, 1], points[:, 0]
     penalty = 0.01
     cfg = RecognizerConfig(
-        mode="cf", k=3, num_ranked=4, exclude=0, select_turns=4, turn_penalty=penalty
+        mode="cf", k=3, num_ranked=4, exclude=0, select_turns=4, turn_penalty=penalty, shifts=()
     )
     rec = PlaceRecognizer(net, params, cfg)
     plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, select_turns=1))
@@ -328,3 +337,38 @@ def test_select_turns_refuses_summed_descriptors():
     RecognizerConfig(select_turns=4, union_turns=4)  # the union's second list is apart
     with pytest.raises(ValueError, match="turn_penalty"):
         RecognizerConfig(turn_penalty=-0.1)
+
+
+def test_a_shifted_query_view_finds_the_scan_a_few_metres_behind():
+    """The query's sensor is 4 m ahead of where database scan 3 was taken, heading unchanged:
+    its view shifted back by 4 m is that scan's BEV exactly, so the scan is selected at
+    distance 0 and verified against itself, which the query as it is does not achieve."""
+    net, params = tiny_network()
+    scans = toy()[1][:12]
+    grid = lambda p: (np.round(np.asarray(p, np.float64) * 64) / 64).astype(np.float32)  # noqa: E731
+    clouds = [grid(s.points) for s in scans]
+    ahead = clouds[3].copy()
+    ahead[:, 0] -= 4.0
+    cfg = RecognizerConfig(mode="cf", k=3, num_ranked=4, exclude=0, shifts=(-4.0, 4.0))
+    rec = PlaceRecognizer(net, params, cfg)
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, shifts=()))
+    for cloud in clouds:
+        rec.add(cloud)
+        plain.add(cloud)
+    result = rec.query(ahead)
+    assert result.candidates[0] == 3
+    np.testing.assert_allclose(result.distances[0], 0.0, atol=1e-3)
+    assert plain.query(ahead).distances[0] > 0.01
+    feat = net.encode(params, voxelize_scan(clouds[3], net.config.voxel)[None])
+    self_tau = float(net.verify(params, feat[0], feat)[0][0])
+    assert result.taus[0] >= self_tau - 1e-5
+    np.testing.assert_array_equal(rec.shifted_views(ahead).shape, (2, *net.config.feature_shape))
+
+
+def test_shifts_are_metres():
+    assert RecognizerConfig(shifts=[-4, 4]).shifts == (-4.0, 4.0)
+    assert RecognizerConfig(shifts=()).shifts == ()
+    with pytest.raises(ValueError, match="finite"):
+        RecognizerConfig(shifts=(float("nan"),))
+    with pytest.raises(ValueError, match="shifts=()"):
+        RecognizerConfig(describe_turns=2, select_turns=1)

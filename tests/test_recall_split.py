@@ -16,7 +16,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 import recall_split  # noqa: E402
 import revisit_kinds  # noqa: E402
 
-TURNED = {"verify_turns": 4, "describe_turns": 2, "select_turns": 1}  # add(): fewer views
+TURNED = {
+    "verify_turns": 4,
+    "describe_turns": 2,
+    "select_turns": 1,
+    "shifts": (),
+}  # add(): fewer views
 
 
 def test_searching_only_revisits_keeps_their_results():

@@ -23,6 +23,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         union_turns=1,
         select_turns=1,
         turn_penalty=0.05,
+        shifts=(),
         out=tmp_path,
     )
     return argparse.Namespace(**{**base, **changes})
@@ -61,6 +62,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"union_turns": 4},
         {"select_turns": 4},
         {"turn_penalty": 0.1},
+        {"shifts": (-4.0, 4.0)},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):

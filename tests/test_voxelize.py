@@ -8,7 +8,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from c2f_jax.config import VoxelConfig
-from c2f_jax.voxelize import bucket_size, pad_points, voxelize, voxelize_numpy, voxelize_scan
+from c2f_jax.voxelize import (
+    bucket_size,
+    pad_points,
+    voxelize,
+    voxelize_numpy,
+    voxelize_scan,
+    voxelize_scan_shifted,
+)
 
 SMALL = VoxelConfig(shape=(32, 32, 8))
 
@@ -68,6 +75,26 @@ def test_rotating_the_cloud_rotates_the_grid(seed, quarter_turns):
     rotated = (pts @ rot.T).astype(np.float32)
     expected = np.rot90(np.asarray(voxelize_scan(pts, SMALL)), k=quarter_turns, axes=(0, 1))
     np.testing.assert_array_equal(np.asarray(voxelize_scan(rotated, SMALL)), expected)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), di=st.integers(-5, 5), dj=st.integers(-5, 5))
+def test_moving_the_sensor_by_whole_cells_shifts_the_grid(seed, di, dj):
+    """The sensor moved by ``(di, dj)`` cells sees cell ``(i, j)`` of the original grid at
+    ``(i - di, j - dj)``; what moves out of the crop is gone, nothing moves in."""
+    rng = np.random.default_rng(seed)
+    nx, ny, nz = SMALL.shape
+    cells = rng.integers(0, (nx, ny, nz), size=(300, 3))
+    size = np.asarray(SMALL.cell_size)
+    lo = np.array([SMALL.x_range[0], SMALL.y_range[0], SMALL.z_range[0]])
+    pts = (lo + (cells + 0.5) * size).astype(np.float32)
+    offsets = [(0.0, 0.0), (di * size[0], dj * size[1])]
+    plain, moved = np.asarray(voxelize_scan_shifted(pts, offsets, SMALL))
+    np.testing.assert_array_equal(plain, np.asarray(voxelize_scan(pts, SMALL)))
+    expected = np.zeros_like(plain)
+    src = plain[max(di, 0) : nx + min(di, 0), max(dj, 0) : ny + min(dj, 0)]
+    expected[max(-di, 0) : nx + min(-di, 0), max(-dj, 0) : ny + min(-dj, 0)] = src
+    np.testing.assert_array_equal(moved, expected)
 
 
 def test_vmap_equals_loop():
