@@ -339,28 +339,28 @@ class PlaceRecognizer:
     def query(self, scan, exclude: int | None = None) -> QueryResult:
         """Search the database without inserting (``exclude`` newest scans skipped)."""
         timings: dict[str, float] = {}
-        views, keys = self._embed(scan, timings)
-        shifted = self.shifted_views(scan, timings)
+        _, _, query_views, probed = self._embed_query(scan, timings)
         exclude = self.config.exclude if exclude is None else exclude
-        keys = self._with_probe(views, shifted, keys, timings)
-        query_views = self._query_views(views, shifted)
-        return self._search(query_views, keys, len(self), len(self) - exclude, timings)
+        return self._search(query_views, probed, len(self), len(self) - exclude, timings)
 
     def process(self, scan) -> QueryResult:
         """Online step: query the scan against ``[0, len - exclude)``, then insert it."""
         timings: dict[str, float] = {}
-        views, keys = self._embed(scan, timings)
-        shifted = self.shifted_views(scan, timings)
+        feat, keys, query_views, probed = self._embed_query(scan, timings)
         index = len(self)
-        probed = self._with_probe(views, shifted, keys, timings)
-        query_views = self._query_views(views, shifted)
         result = self._search(query_views, probed, index, index - self.config.exclude, timings)
-        self._insert(views[0], keys, timings)
+        self._insert(feat, keys, timings)
         return result
 
-    def _query_views(self, views, shifted):
-        """The views the overlap head verifies: ``verify_turns`` turned ones, then the shifted."""
-        return jnp.concatenate([views[:: self._turns // self.config.verify_turns], shifted])
+    def _embed_query(self, scan, timings):
+        """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV
+        feature and database keys, the views the overlap head verifies (``verify_turns`` turned
+        ones, then the shifted ones) and the keys + the selection's probe (:meth:`_with_probe`)."""
+        views, keys = self._embed(scan, timings)
+        shifted = self.shifted_views(scan, timings)
+        probed = self._with_probe(views, shifted, keys, timings)
+        turned = views[:: self._turns // self.config.verify_turns]
+        return views[0], keys, jnp.concatenate([turned, shifted]), probed
 
     def _with_probe(self, views, shifted, keys, timings) -> dict:
         """``keys`` + ``"probe"``, the query descriptors the selection compares (``[V, D]``: as
