@@ -81,3 +81,14 @@ def test_weights_fingerprint_follows_the_file(tmp_path):
     (folder / "params.npz").write_bytes(b"two")
     assert run_all.weights_fingerprint(str(folder)) != first
     assert run_all.weights_fingerprint("random") == "random"
+
+
+def test_shift_options_parse_metres():
+    parser = argparse.ArgumentParser()
+    run_all.add_turn_options(parser)
+    assert parser.parse_args([]).shifts == (-4.0, 4.0)
+    assert parser.parse_args(["--shifts=-8,8"]).shifts == (-8.0, 8.0)
+    assert parser.parse_args(["--shifts=none"]).shifts == ()
+    assert parser.parse_args(["--shifts="]).shifts == ()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--shifts=far"])
