@@ -85,14 +85,21 @@ def format_misses(distances: np.ndarray) -> str:
     )
 
 
-def run_positions(folder: Path) -> tuple[np.ndarray, dict]:
-    """2-D positions of the scans a run folder evaluated, and its ``eval`` config."""
+def run_sequence(folder: Path):
+    """``(sequence, eval config)``: the scans a run folder evaluated (strided as it ran) and its
+    ``eval`` settings as written to ``config.json``."""
     from c2f_jax.evaluation import EvalConfig, load_sequence
 
     saved = json.loads((folder / "config.json").read_text())["eval"]
     names = {f.name for f in dataclasses.fields(EvalConfig)}
     config = EvalConfig(**{k: v for k, v in saved.items() if k in names}).resolved()
-    positions = load_sequence(config).positions_2d
+    return load_sequence(config), saved
+
+
+def run_positions(folder: Path) -> tuple[np.ndarray, dict]:
+    """2-D positions of the scans a run folder evaluated, and its ``eval`` config."""
+    sequence, saved = run_sequence(folder)
+    positions = sequence.positions_2d
     if positions is None:
         raise SystemExit(f"{folder}: the sequence has no poses, so revisits are unknown")
     return np.asarray(positions), saved

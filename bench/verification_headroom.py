@@ -84,22 +84,21 @@ def run_headroom(folder: Path, deltas=DELTAS, phase: bool = True) -> dict[str, f
     for d in deltas:
         out[f"oracle {d:g}"] = 100 * right[rows, tie_break(taus, true, d)].mean()
     if phase:
-        estimated = phase_distances(folder, saved, queries, cands)
+        estimated = phase_distances(folder, queries, cands)
         for d in deltas:
             out[f"phase {d:g}"] = 100 * right[rows, tie_break(taus, estimated, d)].mean()
     return out
 
 
-def phase_distances(folder: Path, saved: dict, queries, cands) -> np.ndarray:
+def phase_distances(folder: Path, queries, cands) -> np.ndarray:
     """``[Q, K]`` metres between each query and candidate, estimated by :func:`phase_offset`."""
-    import dataclasses
+    from revisit_kinds import run_sequence
 
-    from c2f_jax.evaluation import EvalConfig, load_model, load_sequence
+    from c2f_jax.evaluation import EvalConfig, load_model
 
-    names = {f.name for f in dataclasses.fields(EvalConfig)}
-    config = EvalConfig(**{k: v for k, v in saved.items() if k in names}).resolved()
-    sequence = load_sequence(config)
-    voxel = load_model(config)[0].config.voxel
+    sequence, saved = run_sequence(folder)
+    net, _ = load_model(EvalConfig(checkpoint=saved["checkpoint"], model=saved["model"]))
+    voxel = net.config.voxel
     cache: dict[int, np.ndarray] = {}
 
     def image(i: int) -> np.ndarray:

@@ -392,7 +392,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         union_turns=config.union_turns,
         select_turns=config.select_turns,
         turn_penalty=config.turn_penalty,
-        shifts=tuple(config.shifts),
+        shifts=config.shifts,
     )
 
 

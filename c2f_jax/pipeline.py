@@ -271,7 +271,11 @@ class PlaceRecognizer:
         self._turns = max(self._insert_turns, config.verify_turns, config.select_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
-        self._offsets = np.array([(s, 0.0) for s in config.shifts], np.float32).reshape(-1, 2)
+        # view 0 unmoved, then the shifted sensor positions: one padding, one voxelize call
+        self._offsets = np.array([(0.0, 0.0)] + [(s, 0.0) for s in config.shifts], np.float32)
+        penalty = np.zeros(config.select_turns + len(config.shifts), np.float32)
+        penalty[1 : config.select_turns] = config.turn_penalty
+        self._penalty = jnp.asarray(penalty)  # per probe view: as it is, turned, shifted
 
     def __len__(self) -> int:
         return self._store.size
@@ -293,18 +297,30 @@ class PlaceRecognizer:
         the largest of the descriptor's ``turns`` and the config's ``*_turns``)
         and descriptor ``[D]`` of a scan (``Scan`` or ``[N, 3+]``)."""
         timings = {} if timings is None else timings
-        turns = self._turns if turns is None else turns
+        return self._embed_bev(self._voxelize(scan, timings)[0], timings, turns)
+
+    def _voxelize(self, scan, timings: dict[str, float], shifted: bool = False):
+        """``[1 + S, X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
+        ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts``."""
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
-        bev = _timed(timings, "voxelize", voxelize_scan, points, self.model_config.voxel, source)
+        voxel = self.model_config.voxel
+        if not (shifted and self.config.shifts):
+            return _timed(timings, "voxelize", voxelize_scan, points, voxel, source)[None]
+        moves = self._offsets
+        return _timed(timings, "voxelize", voxelize_scan_shifted, points, moves, voxel, source)
+
+    def _embed_bev(self, bev, timings: dict[str, float], turns: int | None = None):
+        """:meth:`embed` of a BEV ``[X, Y, Z]``."""
+        turns = self._turns if turns is None else turns
         encode = functools.partial(self.network.encode_turns, turns=turns)
         views = _timed(timings, "encode", encode, self.params, bev[None])
         desc = _timed(timings, "describe", self._describe, self.params, views)
         return views[0], desc[0]
 
-    def _embed(self, scan, timings: dict[str, float], turns: int | None = None):
-        """:meth:`embed` + the database keys ``{"desc": [D]}`` (+ ``"union": [D]``)."""
-        views, desc = self.embed(scan, timings, turns)
+    def _embed(self, bev, timings: dict[str, float], turns: int | None = None):
+        """:meth:`_embed_bev` + the database keys ``{"desc": [D]}`` (+ ``"union": [D]``)."""
+        views, desc = self._embed_bev(bev, timings, turns)
         keys = {"desc": desc}
         if self.config.union_turns > 1:
             union = _timed(timings, "describe", self._describe_union, self.params, views[None])
@@ -315,25 +331,17 @@ class PlaceRecognizer:
         """``[S, h, w, C]`` BEV features of a scan seen from its sensor moved by each of
         ``config.shifts`` along its x axis (``S = 0``: an empty array)."""
         timings = {} if timings is None else timings
-        if not self.config.shifts:
+        return self._encode_shifted(self._voxelize(scan, timings, shifted=True)[1:], timings)
+
+    def _encode_shifted(self, bevs, timings: dict[str, float]):
+        if not len(bevs):
             return jnp.zeros((0, *self.model_config.feature_shape), jnp.float32)
-        points = getattr(scan, "points", scan)
-        source = str(getattr(scan, "source", "scan"))
-        bevs = _timed(
-            timings,
-            "voxelize",
-            voxelize_scan_shifted,
-            points,
-            self._offsets,
-            self.model_config.voxel,
-            source,
-        )
         return _timed(timings, "encode", self.network.encode, self.params, bevs)
 
     def add(self, scan) -> int:
         """Insert a scan without searching; returns its database index. Encodes only the views
         the descriptor needs (not the query views of ``verify_turns``)."""
-        views, keys = self._embed(scan, {}, self._insert_turns)
+        views, keys = self._embed(self._voxelize(scan, {})[0], {}, self._insert_turns)
         return self._insert(views[0], keys, {})
 
     def query(self, scan, exclude: int | None = None) -> QueryResult:
@@ -356,8 +364,9 @@ class PlaceRecognizer:
         """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV
         feature and database keys, the views the overlap head verifies (``verify_turns`` turned
         ones, then the shifted ones) and the keys + the selection's probe (:meth:`_with_probe`)."""
-        views, keys = self._embed(scan, timings)
-        shifted = self.shifted_views(scan, timings)
+        bevs = self._voxelize(scan, timings, shifted=True)
+        views, keys = self._embed(bevs[0], timings)
+        shifted = self._encode_shifted(bevs[1:], timings)
         probed = self._with_probe(views, shifted, keys, timings)
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, shifted]), probed
@@ -365,17 +374,14 @@ class PlaceRecognizer:
     def _with_probe(self, views, shifted, keys, timings) -> dict:
         """``keys`` + ``"probe"``, the query descriptors the selection compares (``[V, D]``: as
         it is, the other ``select_turns`` views, the shifted views; not stored in the database),
-        and ``"penalty"`` ``[V]``, added to each view's distance."""
+        and ``"penalty"`` ``[V]``, added to each view's distance (fixed by the config)."""
         step = self._turns // self.config.select_turns
         extra = jnp.concatenate([views[step::step], shifted])
         probe = keys["desc"][None]
         if len(extra):
             described = _timed(timings, "describe", self.network.describe, self.params, extra)
             probe = jnp.concatenate([probe, described])
-        turned = self.config.select_turns - 1
-        penalty = np.zeros(len(probe), np.float32)
-        penalty[1 : 1 + turned] = self.config.turn_penalty
-        return {**keys, "probe": probe, "penalty": jnp.asarray(penalty)}
+        return {**keys, "probe": probe, "penalty": self._penalty}
 
     def _insert(self, feat, keys, timings) -> int:
         entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
