@@ -77,6 +77,13 @@ flags.DEFINE_list(
     "views, selected and verified like the turned ones; empty: none (the paper). Default: "
     "RecognizerConfig's (-4,4).",
 )
+flags.DEFINE_list(
+    "oblique",
+    None,
+    "Degrees (comma-separated) by which the query is also turned (its points rotated) for more "
+    "views the overlap head verifies, e.g. 45,135,225,315; empty: none. Default: "
+    "RecognizerConfig's (45,135,225,315).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")
@@ -92,11 +99,12 @@ def main(argv):
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
     given = {name: getattr(_F, name) for name in fields if name in _F}
-    if given.get("shifts") is not None:
-        try:
-            given["shifts"] = tuple(float(s) for s in given["shifts"])
-        except ValueError:
-            sys.exit(f"evaluate.py: --shifts takes metres, got {','.join(given['shifts'])!r}")
+    for name, unit in (("shifts", "metres"), ("oblique", "degrees")):
+        if given.get(name) is not None:
+            try:
+                given[name] = tuple(float(s) for s in given[name])
+            except ValueError:
+                sys.exit(f"evaluate.py: --{name} takes {unit}, got {','.join(given[name])!r}")
     config = EvalConfig(**{k: v for k, v in given.items() if v is not None})
     try:
         folder, result = evaluate(config)

@@ -67,17 +67,21 @@ TURN_OPTIONS = {
     "turn_penalty": "added to the descriptor distance of a turned query view (--select-turns > 1)",
     "shifts": "metres the query's sensor is moved along its x axis for more views, selected "
     "and verified (none: the paper; write --shifts=-4,4)",
+    "oblique": "degrees the query is also turned by (its points rotated) for more verified views "
+    "(none: the paper; write --oblique=45,135,225,315)",
 }
 
 
-def metres(text: str) -> tuple[float, ...]:
-    """``"-4,4"`` -> ``(-4.0, 4.0)``; ``""`` or ``"none"`` -> ``()``."""
+def numbers(text: str) -> tuple[float, ...]:
+    """``"-4,4"`` -> ``(-4.0, 4.0)``; ``""`` or ``"none"`` -> ``()`` (metres, degrees)."""
     if text.strip().lower() in ("", "none"):
         return ()
     try:
         return tuple(float(s) for s in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated metres, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
 
 
 def add_turn_options(parser: argparse.ArgumentParser) -> None:
@@ -86,7 +90,7 @@ def add_turn_options(parser: argparse.ArgumentParser) -> None:
         flag = "--" + name.replace("_", "-")
         default = getattr(RecognizerConfig, name)
         if isinstance(default, tuple):
-            parser.add_argument(flag, type=metres, default=default, help=text)
+            parser.add_argument(flag, type=numbers, default=default, help=text)
         elif isinstance(default, float):
             parser.add_argument(flag, type=float, default=default, help=text)
         else:

@@ -56,8 +56,9 @@ class EvalConfig:
     top ``k`` of the descriptor summed over that many views; ``select_turns``: query views whose
     nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
-    and verified (see :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each
-    ``*_turns`` and no shifts).
+    and verified; ``oblique``: degrees the query is also turned by for more verified views (see
+    :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns`` and no
+    shifts or oblique views).
     """
 
     dataset: str = "sim"
@@ -79,6 +80,7 @@ class EvalConfig:
     select_turns: int = RecognizerConfig.select_turns
     turn_penalty: float = RecognizerConfig.turn_penalty
     shifts: tuple[float, ...] = RecognizerConfig.shifts
+    oblique: tuple[float, ...] = RecognizerConfig.oblique
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -393,6 +395,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         select_turns=config.select_turns,
         turn_penalty=config.turn_penalty,
         shifts=config.shifts,
+        oblique=config.oblique,
     )
 
 

@@ -61,7 +61,11 @@ class RecognizerConfig:
     database scan a few metres behind or ahead on the same road, which the descriptor and the
     head place far apart, is compared from nearly its own viewpoint. Each shift costs one
     voxelization, encoder pass and descriptor and ``k`` more pair verifications; it needs
-    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``)."""
+    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``).
+    ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is also voxelized turned by each of these
+    angles (its points rotated about the sensor, not the grid), and the overlap head verifies
+    those views too (not the selection): crossings of roads that meet at angles between the
+    quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications."""
 
     mode: str = "cf"
     k: int = 25
@@ -77,12 +81,16 @@ class RecognizerConfig:
     select_turns: int = 4
     turn_penalty: float = 0.05
     shifts: tuple[float, ...] = (-4.0, 4.0)
+    oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
 
     def __post_init__(self):
-        shifts = tuple(float(s) for s in np.atleast_1d(np.asarray(self.shifts, np.float64)))
-        if not all(np.isfinite(shifts)):
-            raise ValueError(f"shifts must be finite metres, got {self.shifts}")
-        object.__setattr__(self, "shifts", shifts)
+        for name, unit in (("shifts", "metres"), ("oblique", "degrees")):
+            given = getattr(self, name)
+            values = tuple(float(v) for v in np.atleast_1d(np.asarray(given, np.float64)))
+            if not all(np.isfinite(values)):
+                raise ValueError(f"{name} must be finite {unit}, got {given}")
+            object.__setattr__(self, name, values)
+        shifts = self.shifts
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.k < 1 or self.num_ranked < 1 or self.exclude < 0 or self.chunk < 1:
@@ -271,8 +279,10 @@ class PlaceRecognizer:
         self._turns = max(self._insert_turns, config.verify_turns, config.select_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
-        # view 0 unmoved, then the shifted sensor positions: one padding, one voxelize call
-        self._offsets = np.array([(0.0, 0.0)] + [(s, 0.0) for s in config.shifts], np.float32)
+        # view 0 unmoved, the shifted sensor positions, the oblique turns: one voxelize call
+        moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in config.shifts]
+        moves += [(0.0, 0.0, np.radians(a)) for a in config.oblique]
+        self._offsets = np.array(moves, np.float32)
         penalty = np.zeros(config.select_turns + len(config.shifts), np.float32)
         penalty[1 : config.select_turns] = config.turn_penalty
         self._penalty = jnp.asarray(penalty)  # per probe view: as it is, turned, shifted
@@ -300,12 +310,13 @@ class PlaceRecognizer:
         return self._embed_bev(self._voxelize(scan, timings)[0], timings, turns)
 
     def _voxelize(self, scan, timings: dict[str, float], shifted: bool = False):
-        """``[1 + S, X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
-        ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts``."""
+        """``[1 + S + O, X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
+        ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts`` and turned
+        by each of ``config.oblique``."""
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
         voxel = self.model_config.voxel
-        if not (shifted and self.config.shifts):
+        if not (shifted and len(self._offsets) > 1):
             return _timed(timings, "voxelize", voxelize_scan, points, voxel, source)[None]
         moves = self._offsets
         return _timed(timings, "voxelize", voxelize_scan_shifted, points, moves, voxel, source)
@@ -331,7 +342,8 @@ class PlaceRecognizer:
         """``[S, h, w, C]`` BEV features of a scan seen from its sensor moved by each of
         ``config.shifts`` along its x axis (``S = 0``: an empty array)."""
         timings = {} if timings is None else timings
-        return self._encode_shifted(self._voxelize(scan, timings, shifted=True)[1:], timings)
+        bevs = self._voxelize(scan, timings, shifted=True)[1 : 1 + len(self.config.shifts)]
+        return self._encode_shifted(bevs, timings)
 
     def _encode_shifted(self, bevs, timings: dict[str, float]):
         if not len(bevs):
@@ -363,13 +375,15 @@ class PlaceRecognizer:
     def _embed_query(self, scan, timings):
         """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV
         feature and database keys, the views the overlap head verifies (``verify_turns`` turned
-        ones, then the shifted ones) and the keys + the selection's probe (:meth:`_with_probe`)."""
+        ones, the shifted ones, the oblique ones) and the keys + the selection's probe
+        (:meth:`_with_probe`, which leaves the oblique views out)."""
         bevs = self._voxelize(scan, timings, shifted=True)
         views, keys = self._embed(bevs[0], timings)
-        shifted = self._encode_shifted(bevs[1:], timings)
+        extra = self._encode_shifted(bevs[1:], timings)
+        shifted = extra[: len(self.config.shifts)]
         probed = self._with_probe(views, shifted, keys, timings)
         turned = views[:: self._turns // self.config.verify_turns]
-        return views[0], keys, jnp.concatenate([turned, shifted]), probed
+        return views[0], keys, jnp.concatenate([turned, extra]), probed
 
     def _with_probe(self, views, shifted, keys, timings) -> dict:
         """``keys`` + ``"probe"``, the query descriptors the selection compares (``[V, D]``: as

@@ -64,9 +64,36 @@ def voxelize_shifted(
 ) -> jax.Array:
     """BEVs ``[S, X, Y, Z]`` of ``points`` ``[N, 3]`` seen from the sensor moved by each of
     ``offsets`` ``[S, 2]`` (metres along its own x and y, heading unchanged): the grid of
-    ``points - (dx, dy, 0)``. Moving by a whole number of cells shifts the grid by as many."""
-    moves = jnp.pad(jnp.asarray(offsets, jnp.float32), ((0, 0), (0, 1)))
-    return jax.vmap(lambda move: voxelize(points - move, mask, config, dtype))(moves)
+    ``points - (dx, dy, 0)``. Moving by a whole number of cells shifts the grid by as many.
+    ``offsets`` ``[S, 3]``: the third column turns the moved sensor by that yaw (radians,
+    counter-clockwise), the grid of ``Rz(-yaw) (points - (dx, dy, 0))``; a quarter turn turns
+    the grid as ``np.rot90(grid, -1, (0, 1))`` does."""
+    offsets = jnp.asarray(offsets, jnp.float32)
+    if offsets.shape[-1] == 2:
+        offsets = jnp.pad(offsets, ((0, 0), (0, 1)))
+    points = points.astype(jnp.float32)
+
+    def view(move):
+        c, s = jnp.cos(move[2]), jnp.sin(move[2])
+        x, y = points[:, 0] - move[0], points[:, 1] - move[1]
+        moved = jnp.stack([c * x + s * y, c * y - s * x, points[:, 2]], axis=-1)
+        return voxelize(moved, mask, config, dtype)
+
+    return jax.vmap(view)(offsets)
+
+
+def shift_grid(bev: np.ndarray, di: int, dj: int = 0) -> np.ndarray:
+    """Occupancy ``[..., X, Y, Z]`` as the sensor moved by ``(di, dj)`` whole cells sees it: cell
+    ``(i, j)`` goes to ``(i - di, j - dj)``, what leaves the crop is gone, nothing comes in (the
+    law :func:`voxelize_shifted` obeys for whole-cell moves; for grids whose points are gone)."""
+    bev = np.asarray(bev)
+    nx, ny = bev.shape[-3:-1]
+    out = np.zeros_like(bev)
+    if abs(di) >= nx or abs(dj) >= ny:
+        return out
+    src = bev[..., max(di, 0) : nx + min(di, 0), max(dj, 0) : ny + min(dj, 0), :]
+    out[..., max(-di, 0) : nx + min(-di, 0), max(-dj, 0) : ny + min(-dj, 0), :] = src
+    return out
 
 
 def voxelize_numpy(points: np.ndarray, config: VoxelConfig = PAPER_GRID) -> np.ndarray:
@@ -128,8 +155,11 @@ def voxelize_scan(
 def voxelize_scan_shifted(
     points: np.ndarray, offsets, config: VoxelConfig = PAPER_GRID, source: str = "scan"
 ) -> jax.Array:
-    """Host convenience: :func:`voxelize_shifted` of one scan ``[N, >=3]`` -> ``[S, X, Y, Z]``."""
-    offsets = np.asarray(offsets, np.float32).reshape(-1, 2)
+    """Host convenience: :func:`voxelize_shifted` of one scan ``[N, >=3]`` -> ``[S, X, Y, Z]``
+    (``offsets`` ``[S, 2]`` or, with yaws, ``[S, 3]``)."""
+    offsets = np.asarray(offsets, np.float32)
+    if offsets.ndim != 2 or offsets.shape[1] not in (2, 3):
+        raise ValueError(f"{source}: offsets must be [S, 2] or [S, 3], got shape {offsets.shape}")
     padded = pad_points(points, source=source)
     return voxelize_shifted(
         jnp.asarray(padded.points), jnp.asarray(padded.mask), jnp.asarray(offsets), config

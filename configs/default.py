@@ -128,6 +128,9 @@ def get_config() -> ml_collections.ConfigDict:
     # lists selected as RecognizerConfig.select_turns / turn_penalty select (1: the query as it is)
     c.stage3.rank_select_turns = 1
     c.stage3.rank_turn_penalty = 0.05
+    # + the query seen from its sensor moved that many metres along x (RecognizerConfig.shifts),
+    # approximated on cached grids by whole cells; (): none
+    c.stage3.rank_shifts = ()
     c.stage3.rank_val_queries = 150
     c.stage3.val_pairs = 96
     c.stage3.log_every = 10

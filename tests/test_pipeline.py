@@ -37,6 +37,7 @@ def online(mode: str, storage: str = "float32"):
         describe_turns=1,
         select_turns=1,
         shifts=(),
+        oblique=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -180,6 +181,7 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
         describe_turns=describe_turns,
         select_turns=1,
         shifts=(),
+        oblique=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
@@ -267,6 +269,7 @@ def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
         select_turns=select_turns,
         turn_penalty=penalty,
         shifts=(),
+        oblique=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     scans = toy()[1]
@@ -365,10 +368,42 @@ def test_a_shifted_query_view_finds_the_scan_a_few_metres_behind():
     np.testing.assert_array_equal(rec.shifted_views(ahead).shape, (2, *net.config.feature_shape))
 
 
+def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
+    """The query is database scan 3 seen from its sensor turned -45 degrees (its points turned
+    +45): the oblique view, the sensor turned +45 degrees, is that scan's BEV, so its tau is the scan's tau with itself, and
+    the selection (which leaves oblique views out) is unchanged."""
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    a = np.radians(45.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
+    cfg = RecognizerConfig(mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), oblique=(45.0,))
+    rec = PlaceRecognizer(net, params, cfg)
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, oblique=()))
+    for cloud in clouds:
+        rec.add(cloud)
+        plain.add(cloud)
+    result, before = rec.query(turned), plain.query(turned)
+    np.testing.assert_array_equal(result.candidates, before.candidates)
+    bev = np.asarray(voxelize_scan(clouds[3], net.config.voxel))
+    back = np.asarray(rec._voxelize(turned, {}, shifted=True)[1])
+    assert np.sum(back != bev) <= 0.01 * bev.sum()  # float rounding at cell borders only
+    as_is = np.asarray(voxelize_scan(turned, net.config.voxel))
+    assert np.sum(as_is != bev) > 0.3 * bev.sum()
+    feat = net.encode(params, bev[None])
+    self_tau = float(net.verify(params, feat[0], feat)[0][0])
+    row = int(np.flatnonzero(result.candidates == 3)[0])
+    np.testing.assert_allclose(result.taus[row], self_tau, atol=5e-3)
+    assert np.all(result.taus >= before.taus - 1e-6)
+
+
 def test_shifts_are_metres():
     assert RecognizerConfig(shifts=[-4, 4]).shifts == (-4.0, 4.0)
     assert RecognizerConfig(shifts=()).shifts == ()
     with pytest.raises(ValueError, match="finite"):
         RecognizerConfig(shifts=(float("nan"),))
+    assert RecognizerConfig(oblique=45).oblique == (45.0,)
+    with pytest.raises(ValueError, match="oblique must be finite degrees"):
+        RecognizerConfig(oblique=(float("inf"),))
     with pytest.raises(ValueError, match="shifts=()"):
         RecognizerConfig(describe_turns=2, select_turns=1)

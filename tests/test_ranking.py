@@ -19,9 +19,12 @@ from c2f_jax.training.ranking import (
     candidate_lists,
     choice_recall,
     choose_subset,
+    probe_descriptors,
     revisit_queries,
-    turned_probes,
+    shift_cells,
+    view_penalties,
 )
+from c2f_jax.voxelize import shift_grid
 
 TINY = get_config("tiny")
 
@@ -62,7 +65,7 @@ def test_turned_lists_select_by_the_nearest_view(scans, ranked):
     ``turn_penalty`` added for a turned one; one view per query gives the plain lists."""
     net, params, desc, _ = ranked
     queries = revisit_queries(scans)
-    probes = turned_probes(net, params, scans, queries, desc, 4)
+    probes = probe_descriptors(net, params, scans, queries, desc, 4)
     assert probes.shape == (len(queries), 4, desc.shape[1])
     np.testing.assert_array_equal(probes[:, 0], desc[queries])
     assert not np.allclose(probes[:, 1], probes[:, 0], atol=1e-3)
@@ -81,6 +84,34 @@ def test_turned_lists_select_by_the_nearest_view(scans, ranked):
         np.testing.assert_array_equal(cands, database[np.argsort(dist.min(0), kind="stable")[:6]])
     changed = sum(not np.array_equal(a, b) for a, b in zip(lists.candidates, plain.candidates))
     assert np.array_equal(lists.queries, plain.queries) and changed > 0
+
+
+def test_shifted_probes_are_the_descriptors_of_the_moved_grids(scans, ranked):
+    """Shifted views follow the turned ones, are described from the grid moved by whole cells,
+    and select with no penalty (the pipeline's per-view penalties)."""
+    net, params, desc, _ = ranked
+    cell = TINY.voxel.cell_size[0]
+    cells = shift_cells(net, (-4.0, 4.0))
+    assert cells == (-round(4.0 / cell), round(4.0 / cell)) and cells[1] > 0
+    queries = revisit_queries(scans)[:6]
+    probes = probe_descriptors(net, params, scans, queries, desc, 2, cells)
+    assert probes.shape == (len(queries), 4, desc.shape[1])
+    moved = shift_grid(scans.bev(queries), cells[1])
+    want = np.asarray(net.describe(params, net.encode(params, moved)[:, None]))
+    np.testing.assert_allclose(probes[:, 3], want, atol=1e-5)
+    np.testing.assert_array_equal(view_penalties(2, 2, 0.3), [0.0, 0.3, 0.0, 0.0])
+    np.testing.assert_array_equal(view_penalties(4, 0, 0.3), [0.0, 0.3, 0.3, 0.3])
+
+
+def test_ranking_views_hold_the_shifted_queries(scans, ranked):
+    net, params, _, data = ranked
+    cells = shift_cells(net, (4.0,))
+    shifted = RankingData(net, params, scans, data.feats, data.lists, cells)
+    assert shifted.views.shape == (len(data), 5, *TINY.feature_shape)
+    np.testing.assert_array_equal(shifted.views[:, :4], data.views)
+    moved = shift_grid(scans.bev(data.lists.queries[:3]), cells[0])
+    want = np.asarray(net.encode(params, moved)).astype(np.float16)
+    np.testing.assert_allclose(shifted.views[:3, 4], want, atol=2e-3)
 
 
 def test_injected_lists_hold_a_positive_and_a_negative(scans, ranked):

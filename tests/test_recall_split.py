@@ -21,6 +21,7 @@ TURNED = {
     "describe_turns": 2,
     "select_turns": 1,
     "shifts": (),
+    "oblique": (),
 }  # add(): fewer views
 
 

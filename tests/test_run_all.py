@@ -24,6 +24,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         select_turns=1,
         turn_penalty=0.05,
         shifts=(),
+        oblique=(),
         out=tmp_path,
     )
     return argparse.Namespace(**{**base, **changes})
@@ -63,6 +64,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"select_turns": 4},
         {"turn_penalty": 0.1},
         {"shifts": (-4.0, 4.0)},
+        {"oblique": (45.0,)},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
@@ -83,7 +85,7 @@ def test_weights_fingerprint_follows_the_file(tmp_path):
     assert run_all.weights_fingerprint("random") == "random"
 
 
-def test_shift_options_parse_metres():
+def test_shift_and_oblique_options_parse_numbers():
     parser = argparse.ArgumentParser()
     run_all.add_turn_options(parser)
     assert parser.parse_args([]).shifts == (-4.0, 4.0)
@@ -92,3 +94,6 @@ def test_shift_options_parse_metres():
     assert parser.parse_args(["--shifts="]).shifts == ()
     with pytest.raises(SystemExit):
         parser.parse_args(["--shifts=far"])
+    assert parser.parse_args([]).oblique == (45.0, 135.0, 225.0, 315.0)
+    assert parser.parse_args(["--oblique=none"]).oblique == ()
+    assert parser.parse_args(["--oblique=45,135"]).oblique == (45.0, 135.0)

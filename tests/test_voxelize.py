@@ -11,6 +11,7 @@ from c2f_jax.config import VoxelConfig
 from c2f_jax.voxelize import (
     bucket_size,
     pad_points,
+    shift_grid,
     voxelize,
     voxelize_numpy,
     voxelize_scan,
@@ -91,10 +92,39 @@ def test_moving_the_sensor_by_whole_cells_shifts_the_grid(seed, di, dj):
     offsets = [(0.0, 0.0), (di * size[0], dj * size[1])]
     plain, moved = np.asarray(voxelize_scan_shifted(pts, offsets, SMALL))
     np.testing.assert_array_equal(plain, np.asarray(voxelize_scan(pts, SMALL)))
-    expected = np.zeros_like(plain)
-    src = plain[max(di, 0) : nx + min(di, 0), max(dj, 0) : ny + min(dj, 0)]
-    expected[max(-di, 0) : nx + min(-di, 0), max(-dj, 0) : ny + min(-dj, 0)] = src
-    np.testing.assert_array_equal(moved, expected)
+    np.testing.assert_array_equal(moved, shift_grid(plain, di, dj))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), turns=st.integers(-3, 3), di=st.integers(-4, 4))
+def test_a_turned_sensor_sees_the_turned_grid(seed, turns, di):
+    """A yaw of ``turns`` quarter turns in the offsets turns the moved sensor's grid by as many
+    (``rot90(-turns)``); a yaw of 0 in a third column changes nothing."""
+    rng = np.random.default_rng(seed)
+    cells = rng.integers(0, SMALL.shape, size=(300, 3))
+    size = np.asarray(SMALL.cell_size)
+    lo = np.array([SMALL.x_range[0], SMALL.y_range[0], SMALL.z_range[0]])
+    pts = (lo + (cells + 0.5) * size).astype(np.float32)
+    offsets = [(di * size[0], 0.0), (di * size[0], 0.0)]
+    moved, _ = np.asarray(voxelize_scan_shifted(pts, offsets, SMALL))
+    yawed = [(di * size[0], 0.0, 0.0), (di * size[0], 0.0, turns * np.pi / 2)]
+    same, turned = np.asarray(voxelize_scan_shifted(pts, yawed, SMALL))
+    np.testing.assert_array_equal(same, moved)
+    np.testing.assert_array_equal(turned, np.rot90(moved, -turns, (0, 1)))
+
+
+def test_offsets_of_a_bad_shape_name_the_scan():
+    with pytest.raises(ValueError, match="scan-7.*offsets"):
+        voxelize_scan_shifted(np.zeros((5, 3), np.float32), [1.0, 2.0], SMALL, source="scan-7")
+
+
+def test_shift_grid_moves_cells_against_the_sensor():
+    grid = np.zeros((2, 6, 5, 2), np.uint8)
+    grid[:, 4, 1, 1] = 1
+    grid[:, 0, 3, 0] = 1  # leaves the crop when the sensor moves ahead
+    moved = shift_grid(grid, 3, -1)
+    assert moved.sum() == 2 and np.all(moved[:, 1, 2, 1] == 1)
+    assert not shift_grid(grid, 6).any()
 
 
 def test_vmap_equals_loop():

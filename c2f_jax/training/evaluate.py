@@ -9,6 +9,7 @@ from c2f_jax.model import Network
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import PairSampler
 from c2f_jax.training.supervision import map_iou
+from c2f_jax.voxelize import shift_grid
 
 
 def overlap_validation(
@@ -60,12 +61,16 @@ def padded_map(fn, items: np.ndarray, chunk: int) -> np.ndarray:
     return np.concatenate(out)
 
 
-def encode_set(net: Network, params, scans: ScanSet, batch: int = 32, turn: int = 0):
-    """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan turned by
-    ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` turns them)."""
+def encode_set(
+    net: Network, params, scans: ScanSet, batch: int = 32, turn: int = 0, shift: int = 0
+):
+    """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan seen from
+    its sensor moved ``shift`` whole cells along x (:func:`~c2f_jax.voxelize.shift_grid`), then
+    turned by ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` does)."""
     feats, masks = [], []
     for start in range(0, len(scans), batch):
-        bev = np.rot90(scans.bev(np.arange(start, min(start + batch, len(scans)))), turn, (1, 2))
+        bev = scans.bev(np.arange(start, min(start + batch, len(scans))))
+        bev = np.rot90(shift_grid(bev, shift) if shift else bev, turn, (1, 2))
         feats.append(padded_map(lambda b: net.encode(params, b), bev, batch))
         masks.append(padded_map(net.feature_mask, bev, batch))
     return np.concatenate(feats), np.concatenate(masks)
@@ -115,15 +120,16 @@ def sequence_revisits(
         yield idx, exclude, np.flatnonzero(has)
 
 
-def nearest_view_distance(
-    views: np.ndarray, database: np.ndarray, turn_penalty: float = 0.0
-) -> np.ndarray:
+def nearest_view_distance(views: np.ndarray, database: np.ndarray, turn_penalty=0.0) -> np.ndarray:
     """``[M]`` Euclidean distance of each row of ``database`` ``[M, D]`` to the nearest of a
-    query's ``views`` ``[S, D]`` (view 0: as it is), ``turn_penalty`` added for views 1..S-1:
-    the numpy form of :func:`~c2f_jax.retrieval.turned_distance`."""
+    query's ``views`` ``[S, D]`` (view 0: as it is), ``turn_penalty`` added for views 1..S-1
+    (a scalar) or for view ``s`` ``turn_penalty[s]`` (``[S]``): the numpy form of
+    :func:`~c2f_jax.retrieval.turned_distance`."""
     dist = np.linalg.norm(database[None] - views[:, None], axis=-1)
-    dist[1:] += turn_penalty
-    return dist.min(axis=0)
+    penalty = np.asarray(turn_penalty, np.float64)
+    if penalty.ndim == 0:
+        penalty = np.where(np.arange(len(views)) > 0, penalty, 0.0)
+    return (dist + penalty[:, None]).min(axis=0)
 
 
 def recall_at_1(

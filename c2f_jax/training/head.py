@@ -37,8 +37,10 @@ from c2f_jax.training.ranking import (
     RankingData,
     candidate_lists,
     choice_recall,
+    probe_descriptors,
     revisit_queries,
-    turned_probes,
+    shift_cells,
+    view_penalties,
 )
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose, yaw_matrix
 
@@ -257,10 +259,11 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     on ``stage3.rank_val_queries`` validation queries, the selection metric)."""
     c = config.stage3
     (scans, pairs), (val_scans, val_pairs) = train, val
-    lists = _lists(net, params, scans, pairs, c, inject=True)
-    rank = RankingData(net, params, scans, pairs.feats, lists)
-    val_lists = _lists(net, params, val_scans, val_pairs, c, inject=False)
-    val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists)
+    shifts = shift_cells(net, c.get("rank_shifts", ()))
+    lists = _lists(net, params, scans, pairs, c, shifts, inject=True)
+    rank = RankingData(net, params, scans, pairs.feats, lists, shifts)
+    val_lists = _lists(net, params, val_scans, val_pairs, c, shifts, inject=False)
+    val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists, shifts)
     rows = step_rng(config.seed, 108, 0).permutation(len(val_rank))[: c.rank_val_queries]
     print(
         f"stage 3 ranking: {len(rank)} training lists ({int(lists.injected.sum())} with the "
@@ -279,24 +282,22 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     return ranked_batch, ranked_validate
 
 
-def _lists(net, params, scans, pairs, c, inject: bool):
+def _lists(net, params, scans, pairs, c, shifts: tuple[int, ...], inject: bool):
     """Candidate lists as the pipeline selects them: ``stage3.rank_select_turns`` query views
-    (1: the scan as it is), ``stage3.rank_turn_penalty`` added for a turned one."""
+    (1: the scan as it is), ``stage3.rank_turn_penalty`` added for a turned one, and the views
+    moved by ``shifts`` cells (``stage3.rank_shifts``, :func:`shift_cells`)."""
     desc = pairs.descriptors(net, params)
-    turns, probes = c.get("rank_select_turns", 1), None
-    if turns > 1:
+    turns, probes, penalty = c.get("rank_select_turns", 1), None, c.get("rank_turn_penalty", 0.0)
+    if turns > 1 or shifts:
         if net.config.descriptor.turns > 1:
             raise ValueError(
-                f"stage3.rank_select_turns={turns} needs a descriptor that pools no turns "
-                f"(descriptor.turns={net.config.descriptor.turns}); use 1"
+                f"stage3.rank_select_turns={turns}, rank_shifts={tuple(c.rank_shifts)} need a "
+                f"descriptor that pools no turns (descriptor.turns={net.config.descriptor.turns})"
+                "; use 1 and ()"
             )
         queries = revisit_queries(scans)
-        probes = (queries, turned_probes(net, params, scans, queries, desc, turns))
+        probes = (queries, probe_descriptors(net, params, scans, queries, desc, turns, shifts))
+        penalty = view_penalties(turns, len(shifts), penalty)
     return candidate_lists(
-        desc,
-        scans,
-        c.rank_pool,
-        inject=inject,
-        probes=probes,
-        turn_penalty=c.get("rank_turn_penalty", 0.0),
+        desc, scans, c.rank_pool, inject=inject, probes=probes, turn_penalty=penalty
     )

@@ -9,7 +9,8 @@ are pushed to rank the candidates within 10 m above the others.
 
 Candidate lists follow the evaluation protocol (:func:`candidate_lists`): the database of a
 query is its own sequence up to ``exclude_frames`` source frames earlier; with
-``stage3.rank_select_turns`` they are selected as ``RecognizerConfig.select_turns`` selects.
+``stage3.rank_select_turns`` and ``stage3.rank_shifts`` they are selected and verified as
+``RecognizerConfig.select_turns`` and ``shifts`` select and verify.
 """
 
 from __future__ import annotations
@@ -50,15 +51,38 @@ def revisit_queries(
     return np.concatenate([idx[queries] for idx, _, queries in found])
 
 
-def turned_probes(
-    net: Network, params, scans: ScanSet, queries: np.ndarray, desc: np.ndarray, turns: int
+def shift_cells(net: Network, shifts) -> tuple[int, ...]:
+    """The whole cells along x nearest each of ``shifts`` metres (``RecognizerConfig.shifts``):
+    how the cached grids (their points gone) approximate the pipeline's shifted views."""
+    size = net.config.voxel.cell_size[0]
+    return tuple(int(round(float(s) / size)) for s in shifts)
+
+
+def view_penalties(turns: int, shifts: int, turn_penalty: float) -> np.ndarray:
+    """``[turns + shifts]`` distance penalty of each probe view: 0 as it is, ``turn_penalty``
+    turned, 0 shifted (the pipeline's per-view penalties)."""
+    penalty = np.zeros(turns + shifts)
+    penalty[1:turns] = turn_penalty
+    return penalty
+
+
+def probe_descriptors(
+    net: Network,
+    params,
+    scans: ScanSet,
+    queries: np.ndarray,
+    desc: np.ndarray,
+    turns: int,
+    shifts: tuple[int, ...] = (),
 ) -> np.ndarray:
-    """``[Q, turns, D]`` descriptors of the ``queries`` turned by ``quarter_turns(turns)``, as
-    ``RecognizerConfig.select_turns`` describes a query (view 0: ``desc`` as it is)."""
+    """``[Q, turns + S, D]`` descriptors of the ``queries`` turned by ``quarter_turns(turns)``,
+    then seen from their sensor moved by each of ``shifts`` cells (:func:`shift_cells`), as the
+    pipeline's selection describes a query (view 0: ``desc`` as it is)."""
     views = [desc[queries]]
     subset = scans.subset(queries)
-    for turn in quarter_turns(turns)[1:]:
-        feats, _ = encode_set(net, params, subset, turn=turn)
+    moves = [dict(turn=t) for t in quarter_turns(turns)[1:]] + [dict(shift=c) for c in shifts]
+    for move in moves:
+        feats, _ = encode_set(net, params, subset, **move)
         views.append(descriptors(net, params, feats[:, None]))
     return np.stack(views, axis=1)
 
@@ -71,16 +95,16 @@ def candidate_lists(
     radius: float = metrics.RADIUS,
     inject: bool = False,
     probes: tuple[np.ndarray, np.ndarray] | None = None,
-    turn_penalty: float = 0.0,
+    turn_penalty=0.0,
 ) -> CandidateLists:
     """The candidate lists of every revisit query of ``scans`` (descriptors ``desc [N, D]``).
 
     With ``inject``, a list with no candidate within ``radius`` gets the nearest database scan
     in its last place, and lists whose candidates are all positive are dropped: the lists that
     teach the choice. Without it, every revisit query is kept as the pipeline would see it.
-    ``probes = (queries [Q], views [Q, S, D])`` (:func:`turned_probes`): those queries select
-    by the nearest of their views, ``turn_penalty`` added for a turned one, as the pipeline's
-    ``select_turns`` does.
+    ``probes = (queries [Q], views [Q, S, D])`` (:func:`probe_descriptors`): those queries
+    select by the nearest of their views, ``turn_penalty`` (a scalar for views 1.., or ``[S]``,
+    :func:`view_penalties`) added, as the pipeline's ``select_turns`` and ``shifts`` do.
     """
     probe_of = {} if probes is None else dict(zip(probes[0].tolist(), probes[1]))
     queries, cands, pos, injected = [], [], [], []
@@ -129,14 +153,17 @@ class RankingData:
     """Listwise batches on precomputed features: a pure function of ``(seed, step)``.
 
     ``feats [N, h, w, C]`` are the scans as they are (candidates); each list's query is also
-    held turned by every quarter turn (``views [Q, 4, h, w, C]``, float16).
+    held turned by every quarter turn, then moved by each of ``shifts`` cells
+    (:func:`shift_cells`): ``views [Q, 4 + S, h, w, C]``, float16, the views the pipeline
+    verifies.
     """
 
-    def __init__(self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists):
+    def __init__(self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists, shifts=()):
         self.feats, self.lists = feats, lists
         views = [feats[lists.queries].astype(np.float16)]
-        for turn in range(1, TURNS):
-            f, _ = encode_set(net, params, scans.subset(lists.queries), turn=turn)
+        moves = [dict(turn=t) for t in range(1, TURNS)] + [dict(shift=c) for c in shifts]
+        for move in moves:
+            f, _ = encode_set(net, params, scans.subset(lists.queries), **move)
             views.append(f.astype(np.float16))
         self.views = np.stack(views, axis=1)
 
@@ -144,7 +171,7 @@ class RankingData:
         return len(self.lists.queries)
 
     def batch(self, seed: int, step: int, queries: int, size: int) -> dict[str, np.ndarray]:
-        """``queries`` lists of ``size`` candidates each: ``query_views [B, 4, h, w, C]``,
+        """``queries`` lists of ``size`` candidates each: ``query_views [B, V, h, w, C]``,
         ``cand_feats [B, size, h, w, C]``, ``positive [B, size]``."""
         rng = step_rng(seed, 107, step)
         rows = rng.integers(len(self), size=queries)
@@ -158,8 +185,8 @@ class RankingData:
 
 
 def choice_recall(net: Network, params, data: RankingData, rows: np.ndarray) -> float:
-    """Share of the lists ``rows`` whose highest tau (best over the turns) is a positive: the
-    coarse-to-fine Recall@1 of those queries, with the default ``verify_turns``."""
+    """Share of the lists ``rows`` whose highest tau (best over the query's views) is a positive:
+    the coarse-to-fine Recall@1 of those queries, with the default ``verify_turns``."""
     hits = []
     for r in rows:
         cands = data.feats[data.lists.candidates[r]].astype(np.float32)

@@ -1,0 +1,79 @@
+"""What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
+default views, without the oblique ones, and with the query as it is (the paper), in one run.
+
+    python bench/query_views.py                       # shipped weights, simulated 07
+    python bench/query_views.py --database 200 --queries 40
+
+The database is the first ``--database`` scans of the sequence, the queries the next
+``--queries`` (the whole database searched: ``exclude = 0``). Prints per setting the median
+milliseconds per query, each stage's share (the recognizer's own timings) and the ratio to the
+paper's single view, all measured in this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
+
+SETTINGS = {
+    "defaults": {},
+    "no oblique views": {"oblique": ()},
+    "the paper (one view)": {"verify_turns": 1, "select_turns": 1, "shifts": (), "oblique": ()},
+}
+
+
+def time_queries(net, params, database, queries, changes: dict, k: int = 25) -> dict:
+    """``{"ms": median ms per query, "stages": {stage: median ms}}`` of ``queries`` searched
+    against ``database`` (lists of scans) by a recognizer with ``changes`` to the defaults."""
+    config = dataclasses.replace(RecognizerConfig(k=k, num_ranked=k, exclude=0), **changes)
+    rec = PlaceRecognizer(net, params, config)
+    for scan in database:
+        rec.add(scan)
+    rec.query(queries[0])  # compile
+    total, stages = [], {}
+    for scan in queries:
+        start = time.perf_counter()
+        result = rec.query(scan)
+        total.append(time.perf_counter() - start)
+        for stage, seconds in result.timings.items():
+            stages.setdefault(stage, []).append(seconds)
+    return {
+        "ms": 1e3 * float(np.median(total)),
+        "stages": {s: 1e3 * float(np.median(v)) for s, v in stages.items()},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--checkpoint", default="small")
+    parser.add_argument("--sequence", default="07")
+    parser.add_argument("--database", type=int, default=100)
+    parser.add_argument("--queries", type=int, default=30)
+    args = parser.parse_args()
+    from c2f_jax.evaluation import EvalConfig, load_model, load_sequence
+
+    config = EvalConfig(checkpoint=args.checkpoint, sequence=args.sequence, stride=1).resolved()
+    net, params = load_model(config)
+    seq = load_sequence(config)
+    scans = [seq[i] for i in range(args.database + args.queries)]
+    database, queries = scans[: args.database], scans[args.database :]
+    rows = {name: time_queries(net, params, database, queries, c) for name, c in SETTINGS.items()}
+    base = rows["the paper (one view)"]["ms"]
+    print(
+        "| setting | ms per query | x the paper | " + " | ".join(rows["defaults"]["stages"]) + " |"
+    )
+    print("|---" * (3 + len(rows["defaults"]["stages"])) + "|")
+    for name, row in rows.items():
+        cells = " | ".join(f"{row['stages'].get(s, 0.0):.1f}" for s in rows["defaults"]["stages"])
+        print(f"| {name} | {row['ms']:.0f} | {row['ms'] / base:.2f} | {cells} |")
+
+
+if __name__ == "__main__":
+    main()
