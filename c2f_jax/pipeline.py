@@ -62,10 +62,10 @@ class RecognizerConfig:
     head place far apart, is compared from nearly its own viewpoint. Each shift costs one
     voxelization, encoder pass and descriptor and ``k`` more pair verifications; it needs
     ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``).
-    ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is also voxelized turned by each of these
-    angles (its points rotated about the sensor, not the grid), and the overlap head verifies
-    those views too (not the selection): crossings of roads that meet at angles between the
-    quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications."""
+    ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is
+    also voxelized turned by each of these angles (its points rotated about the sensor, not the
+    grid), and the overlap head verifies those views too (not the selection): crossings of
+    roads that meet at angles between the quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications."""
 
     mode: str = "cf"
     k: int = 25
@@ -90,7 +90,6 @@ class RecognizerConfig:
             if not all(np.isfinite(values)):
                 raise ValueError(f"{name} must be finite {unit}, got {given}")
             object.__setattr__(self, name, values)
-        shifts = self.shifts
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.k < 1 or self.num_ranked < 1 or self.exclude < 0 or self.chunk < 1:
@@ -105,9 +104,9 @@ class RecognizerConfig:
                 f"select_turns={self.select_turns} compares the descriptors of single views: "
                 f"describe_turns={self.describe_turns} needs select_turns=1"
             )
-        if shifts and self.describe_turns > 1:
+        if self.shifts and self.describe_turns > 1:
             raise ValueError(
-                f"shifts={shifts} compares the descriptors of single views: "
+                f"shifts={self.shifts} compares the descriptors of single views: "
                 f"describe_turns={self.describe_turns} needs shifts=()"
             )
         if not self.turn_penalty >= 0:

@@ -66,6 +66,12 @@ def view_penalties(turns: int, shifts: int, turn_penalty: float) -> np.ndarray:
     return penalty
 
 
+def query_moves(turns: int, shifts: tuple[int, ...]) -> list[dict[str, int]]:
+    """:func:`~c2f_jax.training.evaluate.encode_set` arguments of a query's extra views: each
+    quarter turn of ``quarter_turns(turns)`` but the first, then each shift of ``shifts`` cells."""
+    return [dict(turn=t) for t in quarter_turns(turns)[1:]] + [dict(shift=c) for c in shifts]
+
+
 def probe_descriptors(
     net: Network,
     params,
@@ -80,8 +86,7 @@ def probe_descriptors(
     pipeline's selection describes a query (view 0: ``desc`` as it is)."""
     views = [desc[queries]]
     subset = scans.subset(queries)
-    moves = [dict(turn=t) for t in quarter_turns(turns)[1:]] + [dict(shift=c) for c in shifts]
-    for move in moves:
+    for move in query_moves(turns, shifts):
         feats, _ = encode_set(net, params, subset, **move)
         views.append(descriptors(net, params, feats[:, None]))
     return np.stack(views, axis=1)
@@ -161,8 +166,7 @@ class RankingData:
     def __init__(self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists, shifts=()):
         self.feats, self.lists = feats, lists
         views = [feats[lists.queries].astype(np.float16)]
-        moves = [dict(turn=t) for t in range(1, TURNS)] + [dict(shift=c) for c in shifts]
-        for move in moves:
+        for move in query_moves(TURNS, shifts):
             f, _ = encode_set(net, params, scans.subset(lists.queries), **move)
             views.append(f.astype(np.float16))
         self.views = np.stack(views, axis=1)
