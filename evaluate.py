@@ -84,6 +84,16 @@ flags.DEFINE_list(
     "views the overlap head verifies, e.g. 45,135,225,315; empty: none. Default: "
     "RecognizerConfig's (45,135,225,315).",
 )
+flags.DEFINE_float(
+    "tie_margin",
+    None,
+    "cf: among the candidates within this much of the best overlap score, those whose structure "
+    "aligns with the query's within --tie_radius metres come first; 0: off (the paper). "
+    "Default: RecognizerConfig's (0.05).",
+)
+flags.DEFINE_float(
+    "tie_radius", None, "Metres for --tie_margin's alignment. Default: RecognizerConfig's (10)."
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

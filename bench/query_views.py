@@ -1,5 +1,6 @@
 """What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
-default views, without the oblique ones, and with the query as it is (the paper), in one run.
+default views and tie-break, without the tie-break, without the oblique views, and with the
+query as it is (the paper), in one run.
 
     python bench/query_views.py                       # shipped weights, simulated 07
     python bench/query_views.py --database 200 --queries 40
@@ -22,8 +23,15 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 SETTINGS = {
     "defaults": {},
+    "no structure tie-break": {"tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
-    "the paper (one view)": {"verify_turns": 1, "select_turns": 1, "shifts": (), "oblique": ()},
+    "the paper (one view)": {
+        "verify_turns": 1,
+        "select_turns": 1,
+        "shifts": (),
+        "oblique": (),
+        "tie_margin": 0.0,
+    },
 }
 
 

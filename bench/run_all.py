@@ -51,6 +51,7 @@ MODULES = (
     ("Affinity-based Candidate Selection", "Affinity-based candidate selection"),
     ("Pairwise Overlap Estimation (per pair)", "Pairwise overlap estimation (per pair)"),
     ("Pairwise Overlap Estimation (K pairs, per query)", "Pairwise overlap estimation (per query)"),
+    ("Structure alignment of near ties (ours)", "Structure alignment of near ties (per query)"),
     ("Total per scan (without loading)", "Total per scan (without loading)"),
 )
 
@@ -69,6 +70,9 @@ TURN_OPTIONS = {
     "and verified (none: the paper; write --shifts=-4,4)",
     "oblique": "degrees the query is also turned by (its points rotated) for more verified views "
     "(none: the paper; write --oblique=45,135,225,315)",
+    "tie_margin": "near ties of tau within this margin are broken by structure alignment (0: off, "
+    "the paper)",
+    "tie_radius": "metres within which --tie-margin's alignment must place a candidate",
 }
 
 

@@ -56,9 +56,10 @@ class EvalConfig:
     top ``k`` of the descriptor summed over that many views; ``select_turns``: query views whose
     nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
-    and verified; ``oblique``: degrees the query is also turned by for more verified views (see
-    :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns`` and no
-    shifts or oblique views).
+    and verified; ``oblique``: degrees the query is also turned by for more verified views;
+    ``tie_margin`` / ``tie_radius``: near ties of tau broken by structure alignment (see
+    :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
+    shifts or oblique views and ``tie_margin = 0``).
     """
 
     dataset: str = "sim"
@@ -81,6 +82,8 @@ class EvalConfig:
     turn_penalty: float = RecognizerConfig.turn_penalty
     shifts: tuple[float, ...] = RecognizerConfig.shifts
     oblique: tuple[float, ...] = RecognizerConfig.oblique
+    tie_margin: float = RecognizerConfig.tie_margin
+    tie_radius: float = RecognizerConfig.tie_radius
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -205,6 +208,7 @@ RUNTIME_LABELS = {
     "describe": "Attention-guided descriptor generation",
     "select": "Affinity-based candidate selection",
     "verify": "Pairwise overlap estimation (per query)",
+    "align": "Structure alignment of near ties (per query)",
     "prepare": "Overlap entry of the new scan (database side)",
 }
 
@@ -396,6 +400,8 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         turn_penalty=config.turn_penalty,
         shifts=config.shifts,
         oblique=config.oblique,
+        tie_margin=config.tie_margin,
+        tie_radius=config.tie_radius,
     )
 
 

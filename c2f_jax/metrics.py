@@ -238,7 +238,8 @@ def k_ablation(
     exclude: int = EXCLUDE,
     radius: float = RADIUS,
 ) -> dict[str, float]:
-    """Table III: Recall@1 of coarse-to-fine verifying only the top ``k`` descriptor candidates.
+    """Table III: Recall@1 of coarse-to-fine verifying only the top ``k`` descriptor candidates,
+    ranked by tau alone (the paper's; without ``RecognizerConfig.tie_margin``'s tie-break).
 
     ``candidates`` ``[Q, M]`` in descriptor order, ``taus`` ``[Q, M']`` the overlap score of each
     (``nan`` where not verified). ``1%`` is added as a key. A ``k`` deeper than the verified

@@ -20,13 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from c2f_jax import alignment
 from c2f_jax.compact import FORMATS as STORAGE_FORMATS
 from c2f_jax.compact import compress
 from c2f_jax.config import TURNS
 from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
 MODES = ("ad", "cf", "exhaustive")
-STAGES = ("voxelize", "encode", "describe", "select", "verify", "prepare")
+STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "prepare")
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,13 @@ class RecognizerConfig:
     ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is
     also voxelized turned by each of these angles (its points rotated about the sensor, not the
     grid), and the overlap head verifies those views too (not the selection): crossings of
-    roads that meet at angles between the quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications."""
+    roads that meet at angles between the quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications.
+    ``tie_margin`` (``cf``; default 0.05; 0: off, the paper) and ``tie_radius`` (metres, default
+    10): among the candidates whose tau is within ``tie_margin`` of the best, those whose
+    structure a phase correlation aligns with the query's within ``tie_radius`` come first
+    (:mod:`~c2f_jax.alignment`): tau is nearly flat along a road. ``ranking_scores`` stay the
+    taus, so they need not decrease along the ranking. Each database scan keeps a 2 KB structure
+    image; a query costs a few milliseconds per near tie (at most eight)."""
 
     mode: str = "cf"
     k: int = 25
@@ -82,6 +89,8 @@ class RecognizerConfig:
     turn_penalty: float = 0.05
     shifts: tuple[float, ...] = (-4.0, 4.0)
     oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
+    tie_margin: float = 0.05
+    tie_radius: float = 10.0
 
     def __post_init__(self):
         for name, unit in (("shifts", "metres"), ("oblique", "degrees")):
@@ -111,8 +120,18 @@ class RecognizerConfig:
             )
         if not self.turn_penalty >= 0:
             raise ValueError(f"turn_penalty must be >= 0, got {self.turn_penalty}")
+        if not (self.tie_margin >= 0 and self.tie_radius > 0):
+            raise ValueError(
+                f"tie_margin must be >= 0 and tie_radius > 0, got {self.tie_margin}, "
+                f"{self.tie_radius}"
+            )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
+
+    @property
+    def aligns(self) -> bool:
+        """Whether near ties are broken by structure alignment (``cf`` with ``tie_margin > 0``)."""
+        return self.mode == "cf" and self.tie_margin > 0
 
     @property
     def depth(self) -> int:
@@ -229,7 +248,24 @@ def _kernels(network):
     def prepare(params, feat, storage):
         return compress(network.apply_prepare_candidate(params, feat), storage)
 
-    return select, verify_at, prepare
+    @jax.jit
+    def structure(bevs):
+        """``[B, X, Y, Z]`` -> packed structure images ``[B, S, S / 8]``."""
+        return alignment.pack(alignment.structure_image(bevs, network.config.voxel))
+
+    @jax.jit
+    def structure_views(bevs):
+        """Spectra of the structure of ``bevs[0]`` under every quarter turn and of ``bevs[1:]``."""
+        images = alignment.structure_image(bevs, network.config.voxel)
+        turned = jnp.stack([jnp.rot90(images[0], t) for t in range(4)])
+        return alignment.view_spectra(jnp.concatenate([turned, images[1:]]))
+
+    @jax.jit
+    def align_at(spectra, structures, idx):
+        """:func:`~c2f_jax.alignment.phase_offsets` against the database rows ``idx``."""
+        return alignment.phase_offsets(spectra, jnp.take(structures, idx, axis=0))
+
+    return select, verify_at, prepare, structure, structure_views, align_at
 
 
 class PlaceRecognizer:
@@ -250,7 +286,9 @@ class PlaceRecognizer:
         self.params = params
         self.config = config
         self.model_config = network.config
-        self._select, self._verify_at, self._prepare = _kernels(network)
+        kernels = _kernels(network)
+        self._select, self._verify_at, self._prepare = kernels[:3]
+        self._structure, self._structure_views, self._align_at = kernels[3:]
         self._store = GrowingStore(max(config.initial_capacity, config.depth))
         pooled = self.model_config.descriptor.turns
         if pooled > 1 and config.describe_turns > 1:
@@ -332,6 +370,8 @@ class PlaceRecognizer:
         """:meth:`_embed_bev` + the database keys ``{"desc": [D]}`` (+ ``"union": [D]``)."""
         views, desc = self._embed_bev(bev, timings, turns)
         keys = {"desc": desc}
+        if self.config.aligns:
+            keys["structure"] = _timed(timings, "align", self._structure, bev[None])[0]
         if self.config.union_turns > 1:
             union = _timed(timings, "describe", self._describe_union, self.params, views[None])
             keys["union"] = union[0]
@@ -381,6 +421,10 @@ class PlaceRecognizer:
         extra = self._encode_shifted(bevs[1:], timings)
         shifted = extra[: len(self.config.shifts)]
         probed = self._with_probe(views, shifted, keys, timings)
+        if self.config.aligns:
+            oblique = bevs[1 + len(self.config.shifts) :]
+            structure = jnp.concatenate([bevs[:1], oblique])
+            probed["structure_views"] = _timed(timings, "align", self._structure_views, structure)
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
 
@@ -435,7 +479,10 @@ class PlaceRecognizer:
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
             pool_taus = self._verify(feat, pool, len(pool), timings)
             taus[: cfg.k] = pool_taus[: cfg.k]
-            order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
+            if cfg.aligns:
+                order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
+            else:
+                order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
             order = order[pool[order] >= 0]
             rest = idx[cfg.k :][(idx[cfg.k :] >= 0) & ~np.isin(idx[cfg.k :], pool)]
             pad = max(0, len(idx) - len(order) - len(rest))
@@ -455,6 +502,24 @@ class PlaceRecognizer:
         return QueryResult(
             index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified
         )
+
+    def _tie_break(self, spectra, pool: np.ndarray, taus: np.ndarray, timings) -> np.ndarray:
+        """``[K]`` order of the candidates ``pool`` by ``taus`` with the near ties aligned by
+        structure first (:func:`~c2f_jax.alignment.tie_break`; ``spectra``: the query's)."""
+        cfg = self.config
+        rows = np.flatnonzero(alignment.near_ties(taus, cfg.tie_margin))
+        offsets = np.full(len(pool), np.inf)
+        if len(rows) > 1:
+            idx = np.zeros(1 << (len(rows) - 1).bit_length(), np.int32)  # 2, 4 or 8 rows
+            idx[: len(rows)] = pool[rows]
+            structures = self._store.data["structure"]
+            shift, _ = _timed(
+                timings, "align", self._align_at, spectra, structures, jnp.asarray(idx)
+            )
+            shift = np.asarray(shift)[: len(rows)]
+            size = structures.shape[-2]
+            offsets[rows] = alignment.offset_metres(shift, self.model_config.voxel, size)
+        return alignment.tie_break(taus, offsets, cfg.tie_margin, cfg.tie_radius)
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
         """Overlap score of the query views ``feat`` ``[T, h, w, C]`` against database rows

@@ -119,6 +119,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage3.reinit = True  # start the head from a fresh init (its features changed)
     c.stage3.hard_fraction = 0.0  # share of pairs with a descriptor confusion (head.py)
     c.stage3.hard_pool = 25  # confusions per scan: its nearest descriptors of other places
+    # > 0: a pair shown turned more than this many degrees from its partner is a negative
+    # (head.py, sample_pairs): the head learns to need the aligned view; 0: off
+    c.stage3.align_deg = 0.0
     # listwise loss on the choice among each revisit query's candidates (training/ranking.py)
     c.stage3.rank_weight = 0.0
     c.stage3.rank_temperature = 0.05

@@ -81,7 +81,12 @@ def test_metrics_match_the_rankings_on_disk(toy_run):
         seq.positions_2d, ranks["queries"], ranks["ranking"], exclude=10
     )
     assert m["cf"]["recall_at_1"] == pytest.approx(redo["recall_at_1"])
-    assert m["cf"]["recall_at_1"] == pytest.approx(m["k_ablation"]["4"])
+    # Table III reranks the top K by tau alone (the paper's), without the structure tie-break
+    by_tau = metrics.rerank(ranks["candidates"], ranks["taus"], 4)
+    redo_tau = metrics.place_recognition_metrics(
+        seq.positions_2d, ranks["queries"], by_tau, exclude=10
+    )
+    assert m["k_ablation"]["4"] == pytest.approx(redo_tau["recall_at_1"])
     assert m["ad"]["recall_at_1"] == pytest.approx(m["k_ablation"]["1"])
     assert m["k_ablation"]["10"] is None  # deeper than the K=4 verified: reported as missing
     assert set(m["cf"]["recall_at_n"]) == {str(n) for n in range(1, 26)}

@@ -7,8 +7,13 @@ import pytest
 from c2f_jax.config import get_config
 from c2f_jax.model import Network
 from c2f_jax.training.cache import load_scan_set
-from c2f_jax.training.head import FeaturePairs, hard_partners, tau_separation
-from c2f_jax.training.supervision import feature_occupancy, overlap_ground_truth, yaw_matrix
+from c2f_jax.training.head import FeaturePairs, hard_partners, misalignment, tau_separation
+from c2f_jax.training.supervision import (
+    feature_occupancy,
+    overlap_ground_truth,
+    planar_relative_pose,
+    yaw_matrix,
+)
 from c2f_jax.training.synthetic import SyntheticSequence
 from c2f_jax.voxelize import voxelize_numpy
 
@@ -87,3 +92,27 @@ def test_validation_reports_the_auc_against_hard_pairs(pairs):
         data.hard_fraction = 1.0
     result = tau_separation(net, params, data, fixed)
     assert 0.0 <= result["auc_hard"] <= 1.0 and 0.0 <= result["auc"] <= 1.0
+
+
+def test_aligned_pairs_are_positive_and_misaligned_views_negative(scans):
+    """With ``align_deg``, a pair's maps are all zero exactly when the view of scan i it shows
+    is turned more than ``align_deg`` from scan j's heading; near same-direction pairs are
+    shown both ways (aligned as they are, misaligned through the turned view)."""
+    net = Network(TINY)
+    params = net.init(jax.random.PRNGKey(0))
+    data = FeaturePairs(net, params, scans, align_deg=40.0, seed=2)
+    assert data.hard is None and data.turns is not None
+    i, j, gp, gq, d, turned = data.sample(np.random.default_rng(3), 80)
+    near = np.flatnonzero(d < 10)
+    assert 0 < turned[near].sum() < len(near)
+    for n in np.flatnonzero(np.isfinite(d)):
+        rel = planar_relative_pose(scans.poses[i[n]], scans.poses[j[n]])
+        if turned[n]:
+            rel = rel @ yaw_matrix(-data.turns[i[n]] * np.pi / 2)
+        if misalignment(rel) > 40.0:
+            assert not gp[n].any() and not gq[n].any()
+        elif d[n] < 10:
+            assert gp[n].any()
+    plain = FeaturePairs(net, params, scans, seed=2)
+    *_, d0, turned0 = plain.sample(np.random.default_rng(3), 80)
+    assert plain.turns is None and not turned0.any()

@@ -38,6 +38,7 @@ def online(mode: str, storage: str = "float32"):
         select_turns=1,
         shifts=(),
         oblique=(),
+        tie_margin=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -182,6 +183,7 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
         select_turns=1,
         shifts=(),
         oblique=(),
+        tie_margin=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
@@ -270,6 +272,7 @@ def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
         turn_penalty=penalty,
         shifts=(),
         oblique=(),
+        tie_margin=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     scans = toy()[1]

@@ -25,6 +25,8 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         turn_penalty=0.05,
         shifts=(),
         oblique=(),
+        tie_margin=0.0,
+        tie_radius=10.0,
         out=tmp_path,
     )
     return argparse.Namespace(**{**base, **changes})
@@ -65,6 +67,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"turn_penalty": 0.1},
         {"shifts": (-4.0, 4.0)},
         {"oblique": (45.0,)},
+        {"tie_margin": 0.05},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):

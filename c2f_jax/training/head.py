@@ -54,6 +54,7 @@ def sample_pairs(
     hard: list[np.ndarray] | None = None,
     hard_fraction: float = 0.0,
     views: tuple[np.ndarray, np.ndarray] | None = None,
+    align_deg: float = 0.0,
 ):
     """``n`` pairs ``(i, j, gt_i, gt_j, distance, turned)``: 40 % within 10 m (other scans), 30 %
     within 60 m, 30 % farther than 80 m or from another sequence (distance inf).
@@ -62,7 +63,13 @@ def sample_pairs(
     a ``hard_fraction`` of the pairs are such confusions instead; with ``views`` (``turns [N]``
     and the masks ``[N, h, w]`` of each scan turned that many quarter turns), half of those show
     scan i turned (``turned``), as the pipeline's ``verify_turns`` shows every candidate the
-    turned query. Ground truth then comes from the turned mask and pose."""
+    turned query. Ground truth then comes from the turned mask and pose.
+
+    ``align_deg > 0`` (``stage3.align_deg``) makes the head alignment-sensitive: a pair whose
+    shown view of scan i is turned more than that from scan j's heading is a negative (all-zero
+    maps), however much it overlaps; a near pair (< 10 m) of which one view of scan i (as it is
+    or turned) is aligned is shown through that view two times in three, through the other (a
+    negative) otherwise (needs ``views``)."""
     out = []
     while len(out) < n:
         i = int(rng.integers(len(scans)))
@@ -82,17 +89,31 @@ def sample_pairs(
         if len(cand) == 0:
             continue
         j = int(rng.choice(cand))
-        mask_i = views[1][i] if turned else masks[i]
         if np.isfinite(d[j]):
             rel = planar_relative_pose(scans.poses[i], scans.poses[j])
-            if turned:  # the grid turned by k quarter turns is the frame turned by k * 90 deg
-                rel = rel @ yaw_matrix(-views[0][i] * np.pi / 2)
+            # the grid turned by k quarter turns is the frame turned by k * 90 deg
+            turn = None if views is None else yaw_matrix(-views[0][i] * np.pi / 2)
+            if align_deg and turn is not None and not turned and d[j] < 10:
+                as_is = misalignment(rel) <= align_deg
+                if as_is != (misalignment(rel @ turn) <= align_deg):
+                    turned = as_is == bool(rng.random() < 1 / 3)
+            if turned:
+                rel = rel @ turn
+            mask_i = views[1][i] if turned else masks[i]
             gp, gq = overlap_ground_truth(mask_i, masks[j], rel, voxel)
+            if align_deg and misalignment(rel) > align_deg:
+                gp, gq = np.zeros_like(gp), np.zeros_like(gq)
         else:
+            mask_i = views[1][i] if turned else masks[i]
             gp, gq = np.zeros_like(mask_i), np.zeros_like(masks[j])
         out.append((i, j, gp, gq, d[j], turned))
     i, j, gp, gq, d, t = zip(*out)
     return np.array(i), np.array(j), np.stack(gp), np.stack(gq), np.array(d), np.array(t)
+
+
+def misalignment(rel: np.ndarray) -> float:
+    """Degrees ``[0, 180]`` by which the SE(2) ``rel`` ``[3, 3]`` turns."""
+    return float(abs(np.degrees(np.arctan2(rel[1, 0], rel[0, 0]))))
 
 
 def hard_partners(
@@ -113,7 +134,8 @@ class FeaturePairs:
     """Stage-3 batches on precomputed features: a pure function of ``(seed, step)``.
 
     With ``hard_fraction > 0`` it also holds each scan's hard partners (descriptor neighbours
-    that are not the same place, :func:`hard_partners`) and one turned view per scan: ``turns``
+    that are not the same place, :func:`hard_partners`), and with it or ``align_deg > 0``
+    (:func:`sample_pairs`) one turned view per scan: ``turns``
     ``[N]`` quarter turns drawn from ``seed``, ``turned_feats`` and ``turned_masks`` of the scan
     encoded turned that way."""
 
@@ -125,12 +147,15 @@ class FeaturePairs:
         hard_fraction: float = 0.0,
         hard_pool: int = 25,
         seed: int = 0,
+        align_deg: float = 0.0,
     ):
         self.scans, self.voxel = scans, net.config.voxel
         self.feats, self.masks = encode_set(net, params, scans)
         self.hard_fraction, self.hard, self._desc = hard_fraction, None, None
+        self.align_deg, self.turns = align_deg, None
         if hard_fraction > 0:
             self.hard = hard_partners(self.descriptors(net, params), scans, hard_pool)
+        if hard_fraction > 0 or align_deg > 0:
             self.turns = step_rng(seed, 106, 0).integers(1, 4, len(scans))
             self.turned_feats = np.empty_like(self.feats)
             self.turned_masks = np.empty_like(self.masks)
@@ -160,9 +185,17 @@ class FeaturePairs:
 
     def sample(self, rng: np.random.Generator, n: int):
         """``n`` pairs as :func:`sample_pairs` draws them from these scans."""
-        views = None if self.hard is None else (self.turns, self.turned_masks)
+        views = None if self.turns is None else (self.turns, self.turned_masks)
         return sample_pairs(
-            self.scans, self.masks, self.voxel, rng, n, self.hard, self.hard_fraction, views
+            self.scans,
+            self.masks,
+            self.voxel,
+            rng,
+            n,
+            self.hard,
+            self.hard_fraction,
+            views,
+            self.align_deg,
         )
 
     def batch(self, seed: int, step: int, size: int) -> dict[str, np.ndarray]:
@@ -182,7 +215,10 @@ def tau_separation(net: Network, params, pairs: FeaturePairs, fixed, chunk: int 
         prob_p, prob_q = jax.nn.sigmoid(lp), jax.nn.sigmoid(lq)
         tau.append(np.asarray(overlap_score(prob_p, prob_q, b["mask_p"], b["mask_q"])))
     tau = np.concatenate(tau)
-    near, far = tau[d < 10], tau[d > 80]
+    near = d < 10
+    if pairs.align_deg:  # misaligned near pairs are negatives
+        near &= gp.reshape(len(gp), -1).any(axis=1)
+    near, far = tau[near], tau[d > 80]
     if not (len(near) and len(far)):
         raise ValueError(
             f"stage 3 validation needs near and far pairs, got {len(near)} and {len(far)}"
@@ -216,7 +252,11 @@ def run_stage3(
     fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[3], config.seed + 3)
     tic = time.time()
     # configs recorded before these keys existed resume without hard pairs
-    hard = dict(hard_fraction=c.get("hard_fraction", 0.0), hard_pool=c.get("hard_pool", 25))
+    hard = dict(
+        hard_fraction=c.get("hard_fraction", 0.0),
+        hard_pool=c.get("hard_pool", 25),
+        align_deg=c.get("align_deg", 0.0),
+    )
     data = FeaturePairs(net, params, train, seed=config.seed, **hard)
     val_data = FeaturePairs(net, params, val, seed=config.seed + 1, **hard)
     fixed = val_data.sample(step_rng(config.seed, 105, 0), c.val_pairs)

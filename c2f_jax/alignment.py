@@ -1,0 +1,111 @@
+"""Structure alignment: a tie-break among coarse-to-fine's near-tied candidates (beyond the paper).
+
+The overlap score tau is nearly flat along a road (a database scan 15 m back scores about as
+high as one 5 m back), so among the candidates whose tau is within ``tie_margin`` of the best,
+:func:`tie_break` prefers those whose raw structure lines up with the query's within
+``tie_radius`` metres. The translation comes from a phase correlation of *structure images*
+(:func:`structure_image`: the BEV columns holding a voxel above the ground, 128 x 128 cells)
+of the candidate and of each of the query's turned views, the view with the sharpest peak
+giving it (:func:`phase_offsets`); it is the sensor-to-sensor distance when the candidate is
+the same place, whatever the heading.
+
+Each database scan keeps its structure image bit-packed (:func:`pack`, 2 KB); a query pays one
+FFT per view and, per near-tied candidate, one FFT and one inverse FFT per view.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from c2f_jax.config import VoxelConfig
+
+STRUCTURE_SIZE = 128
+MIN_HEIGHT = -1.0  # metres above the sensor's z origin: walls, poles, cars, not the ground disk
+MAX_TIES = 8  # near ties aligned per query (the highest taus): bounds the cost
+
+
+def structure_image(
+    bev: jax.Array, voxel: VoxelConfig, min_height: float = MIN_HEIGHT, size: int = STRUCTURE_SIZE
+) -> jax.Array:
+    """``[..., X, Y, Z]`` occupancy -> ``[..., S, S]`` bool: the columns holding a voxel at
+    least ``min_height`` m above the sensor, max-pooled to ``S = min(size, X)`` cells a side."""
+    x, y = bev.shape[-3:-1]
+    size = min(size, x)
+    if x % size or y % size:
+        raise ValueError(f"a {x} x {y} BEV grid does not pool to {size} x {size} structure cells")
+    first = max(int(np.ceil((min_height - voxel.z_range[0]) / voxel.cell_size[2])), 0)
+    image = jnp.any(bev[..., first:] > 0, axis=-1)
+    lead = image.shape[:-2]
+    image = image.reshape(*lead, size, x // size, size, y // size)
+    return jnp.any(image, axis=(-3, -1))
+
+
+def pack(image: jax.Array) -> jax.Array:
+    """``[..., S, S]`` bool -> ``[..., S, S / 8]`` uint8 (the database's copy)."""
+    return jnp.packbits(image, axis=-1)
+
+
+def unpack(packed: jax.Array, size: int = STRUCTURE_SIZE) -> jax.Array:
+    """:func:`pack`'s inverse: ``[..., S, S / 8]`` uint8 -> ``[..., S, S]`` bool."""
+    return jnp.unpackbits(packed, axis=-1, count=size).astype(bool)
+
+
+def _padded(image: jax.Array) -> tuple[int, int]:
+    return 2 * image.shape[-2], 2 * image.shape[-1]
+
+
+@jax.jit
+def view_spectra(images: jax.Array) -> jax.Array:
+    """``[V, S, S]`` structure images of the query's views -> ``[V, 2S, S + 1]`` complex: the
+    conjugate spectra :func:`phase_offsets` correlates against (zero-padded to twice the size)."""
+    return jnp.conj(jnp.fft.rfft2(images.astype(jnp.float32), s=_padded(images)))
+
+
+@jax.jit
+def phase_offsets(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(shift [M, 2] cells, peak [M])``: for each candidate's packed structure image
+    ``[M, S, S / 8]``, the translation of the sharpest phase-correlation peak over the query's
+    views (``spectra`` of :func:`view_spectra`) and that peak."""
+    size = packed.shape[-2]
+    shape = (2 * size, 2 * size)
+    cand = jnp.fft.rfft2(unpack(packed, size).astype(jnp.float32), s=shape)
+    cross = cand[:, None] * spectra[None]
+    corr = jnp.fft.irfft2(cross / (jnp.abs(cross) + 1e-3), s=shape)  # [M, V, 2S, 2S]
+    flat = corr.reshape(corr.shape[0], -1)
+    best = jnp.argmax(flat, axis=1)
+    cell = best % (shape[0] * shape[1])
+    shift = jnp.stack([cell // shape[1], cell % shape[1]], axis=-1)
+    shift = (shift + size) % (2 * size) - size
+    return shift, jnp.take_along_axis(flat, best[:, None], axis=1)[:, 0]
+
+
+def offset_metres(shift: np.ndarray, voxel: VoxelConfig, size: int) -> np.ndarray:
+    """``[M, 2]`` cell shifts of :func:`phase_offsets` on ``size``-cell images -> ``[M]`` m."""
+    cell = np.array(
+        [(voxel.x_range[1] - voxel.x_range[0]) / size, (voxel.y_range[1] - voxel.y_range[0]) / size]
+    )
+    return np.linalg.norm(np.asarray(shift) * cell, axis=-1)
+
+
+def near_ties(taus: np.ndarray, margin: float, most: int = MAX_TIES) -> np.ndarray:
+    """``[K]`` bool: the candidates whose tau (``nan``: not verified) is within ``margin`` of the
+    highest, at most the ``most`` highest."""
+    valid = ~np.isnan(taus)
+    if not valid.any():
+        return valid
+    key = np.where(valid, taus, -np.inf)
+    near = valid & (key >= key.max() - margin)
+    near[np.argsort(-key, kind="stable")[most:]] = False
+    return near
+
+
+def tie_break(taus: np.ndarray, offsets: np.ndarray, margin: float, radius: float) -> np.ndarray:
+    """``[K]`` order of the candidates: by tau, except that among the near ties
+    (:func:`near_ties`) those whose ``offsets`` ``[K]`` (metres; ``inf``: unknown) are below
+    ``radius`` come first (each group by tau); ``nan`` taus last."""
+    key = np.where(np.isnan(taus), np.inf, -taus)
+    order = np.argsort(key, kind="stable")
+    aligned = near_ties(taus, margin) & (offsets < radius)
+    return order[np.argsort(~aligned[order], kind="stable")]

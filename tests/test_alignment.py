@@ -1,0 +1,134 @@
+"""Structure alignment: packing, phase-correlation offsets, the tie-break and its pipeline use."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from toyseq import ToySequence, tiny_network
+
+from c2f_jax import alignment
+from c2f_jax.config import get_config
+from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
+from c2f_jax.training.synthetic import SyntheticSequence
+from c2f_jax.voxelize import voxelize_numpy
+
+SMALL = get_config("small")
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([8, 32, 128]))
+def test_pack_round_trip(seed, size):
+    image = np.random.default_rng(seed).random((3, size, size)) < 0.3
+    packed = alignment.pack(jnp.asarray(image))
+    assert packed.shape == (3, size, size // 8) and packed.dtype == jnp.uint8
+    np.testing.assert_array_equal(np.asarray(alignment.unpack(packed, size)), image)
+
+
+def test_structure_image_keeps_columns_above_the_ground_and_pools():
+    voxel = get_config("paper").voxel  # 256 cells a side: pooled by 2
+    bev = np.zeros(voxel.shape, np.uint8)
+    first = int(np.ceil((alignment.MIN_HEIGHT - voxel.z_range[0]) / voxel.cell_size[2]))
+    bev[10, 20, first - 1] = 1  # ground: dropped
+    bev[31, 41, first] = 1
+    bev[255, 0, -1] = 1
+    image = np.asarray(alignment.structure_image(jnp.asarray(bev), voxel))
+    assert image.shape == (128, 128)
+    assert set(zip(*np.nonzero(image))) == {(15, 20), (127, 0)}
+
+
+@pytest.mark.parametrize("turn", [0, 2])
+def test_phase_offsets_measure_the_sensor_distance(turn):
+    """Scans of one place 8 m apart, the query seen as it is or from the other lane driving
+    back: the offset of the best view is that distance, a far-off place's is not."""
+    seq = SyntheticSequence(num_scans=60, seed=1, spacing=2.0, density=600)
+    voxel = SMALL.voxel
+
+    def image(i):
+        bev = voxelize_numpy(seq[i].points, voxel)
+        return alignment.structure_image(jnp.asarray(bev), voxel)
+
+    query = 10 if turn == 0 else 50
+    views = jnp.stack([jnp.rot90(image(query), t) for t in range(4)])
+    spectra = alignment.view_spectra(views)
+    cands = [14, 4]
+    packed = alignment.pack(jnp.stack([image(c) for c in cands]))
+    shift, peak = alignment.phase_offsets(spectra, packed)
+    metres = alignment.offset_metres(np.asarray(shift), voxel, 128)
+    true = np.linalg.norm(seq.positions_2d[cands] - seq.positions_2d[query], axis=1)
+    np.testing.assert_allclose(metres, true, atol=1.5)
+    assert (np.asarray(peak) > 0.1).all()
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.3), st.floats(1.0, 20.0))
+def test_tie_break_puts_aligned_near_ties_first(seed, margin, radius):
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 12))
+    taus = rng.random(k)
+    taus[rng.random(k) < 0.2] = np.nan
+    offsets = np.where(rng.random(k) < 0.5, rng.uniform(0, 30, k), np.inf)
+    order = alignment.tie_break(taus, offsets, margin, radius)
+    assert sorted(order.tolist()) == list(range(k))
+    near = alignment.near_ties(taus, margin)
+    assert near.sum() <= alignment.MAX_TIES
+    aligned = near & (offsets < radius)
+    n = int(aligned.sum())
+    assert aligned[order[:n]].all()
+    for group in (order[:n], order[n:]):
+        t = np.where(np.isnan(taus[group]), -np.inf, taus[group])
+        assert (t[:-1] >= t[1:]).all()
+    if not np.isnan(taus).all():
+        best = np.nanargmax(taus)
+        assert order[0] == best or aligned[order[0]]
+
+
+def test_the_recognizer_picks_the_aligned_tie():
+    """With every candidate a near tie, the match is the highest-tau candidate whose structure
+    aligns with the query's within ``tie_radius`` (computed here from the scans directly), the
+    ranking holds the same candidates, and its scores are their taus."""
+    net, params = tiny_network()
+    seq = ToySequence()
+    scans = [seq[i] for i in range(len(seq))]
+    base = RecognizerConfig(
+        mode="cf", k=6, num_ranked=6, exclude=10, shifts=(), oblique=(), tie_margin=0.0
+    )
+    tied = dataclasses.replace(base, tie_margin=1.0, tie_radius=3.0)
+    results = {}
+    for name, cfg in (("plain", base), ("tied", tied)):
+        rec = PlaceRecognizer(net, params, cfg)
+        results[name] = [rec.process(s) for s in scans]
+    voxel = net.config.voxel
+
+    def image(i):
+        return alignment.structure_image(jnp.asarray(voxelize_numpy(scans[i].points, voxel)), voxel)
+
+    moved = 0
+    for plain, tied_r in zip(results["plain"], results["tied"]):
+        if plain.num_database == 0:
+            continue
+        np.testing.assert_array_equal(plain.candidates, tied_r.candidates)
+        np.testing.assert_allclose(plain.taus, tied_r.taus, atol=1e-6)
+        cands = plain.candidates[: base.k]
+        cands = cands[cands >= 0]
+        assert sorted(tied_r.ranking[: len(cands)].tolist()) == sorted(cands.tolist())
+        spectra = alignment.view_spectra(
+            jnp.stack([jnp.rot90(image(plain.index), t) for t in range(4)])
+        )
+        taus = plain.taus[: len(cands)]
+        near = alignment.near_ties(taus, 1.0)
+        shift, _ = alignment.phase_offsets(
+            spectra, alignment.pack(jnp.stack([image(c) for c in cands]))
+        )
+        offsets = alignment.offset_metres(np.asarray(shift), voxel, voxel.shape[0])
+        aligned = near & (offsets < 3.0)
+        expected = (
+            cands[np.argmax(np.where(aligned, taus, -np.inf))] if aligned.any() else plain.match
+        )
+        assert tied_r.match == expected
+        score = dict(zip(cands.tolist(), taus))[tied_r.match]
+        assert tied_r.score == pytest.approx(score, abs=1e-6)
+        moved += tied_r.match != plain.match
+    assert moved > 0
