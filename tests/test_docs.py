@@ -6,7 +6,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", ROOT / "c2f_jax" / "pretrained" / "small" / "TRAINING.md"]
+DOCS = [
+    ROOT / "README.md",
+    ROOT / "c2f_jax" / "pretrained" / "small" / "TRAINING.md",
+    ROOT / "docs" / "results" / "HISTORY.md",
+]
 LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
 
 
