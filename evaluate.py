@@ -84,6 +84,12 @@ flags.DEFINE_list(
     "views the overlap head verifies, e.g. 45,135,225,315; empty: none. Default: "
     "RecognizerConfig's (45,135,225,315).",
 )
+flags.DEFINE_bool(
+    "select_oblique",
+    None,
+    "The oblique views' descriptors also select the k candidates (turn_penalty added); needs "
+    "describe_turns=1. Default: RecognizerConfig's (True).",
+)
 flags.DEFINE_float(
     "tie_margin",
     None,

@@ -70,6 +70,7 @@ TURN_OPTIONS = {
     "and verified (none: the paper; write --shifts=-4,4)",
     "oblique": "degrees the query is also turned by (its points rotated) for more verified views "
     "(none: the paper; write --oblique=45,135,225,315)",
+    "select_oblique": "the oblique views' descriptors also select the K candidates (true/false)",
     "tie_margin": "near ties of tau within this margin are broken by structure alignment (0: off, "
     "the paper)",
     "tie_radius": "metres within which --tie-margin's alignment must place a candidate",
@@ -88,6 +89,16 @@ def numbers(text: str) -> tuple[float, ...]:
         ) from None
 
 
+def yes_no(text: str) -> bool:
+    """``"true"`` / ``"false"`` (also yes/no, 1/0, on/off) -> bool."""
+    value = text.strip().lower()
+    if value in ("true", "yes", "1", "on"):
+        return True
+    if value in ("false", "no", "0", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 def add_turn_options(parser: argparse.ArgumentParser) -> None:
     """``--verify-turns``, ``--describe-turns``, ... (RecognizerConfig's defaults)."""
     for name, text in TURN_OPTIONS.items():
@@ -95,6 +106,8 @@ def add_turn_options(parser: argparse.ArgumentParser) -> None:
         default = getattr(RecognizerConfig, name)
         if isinstance(default, tuple):
             parser.add_argument(flag, type=numbers, default=default, help=text)
+        elif isinstance(default, bool):
+            parser.add_argument(flag, type=yes_no, default=default, help=text)
         elif isinstance(default, float):
             parser.add_argument(flag, type=float, default=default, help=text)
         else:

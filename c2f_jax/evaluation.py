@@ -57,7 +57,7 @@ class EvalConfig:
     nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
-    ``tie_margin`` / ``tie_radius``: near ties of tau broken by structure alignment (see
+    ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius``: near ties of tau broken by structure alignment (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = 0``).
     """
@@ -82,6 +82,7 @@ class EvalConfig:
     turn_penalty: float = RecognizerConfig.turn_penalty
     shifts: tuple[float, ...] = RecognizerConfig.shifts
     oblique: tuple[float, ...] = RecognizerConfig.oblique
+    select_oblique: bool = RecognizerConfig.select_oblique
     tie_margin: float = RecognizerConfig.tie_margin
     tie_radius: float = RecognizerConfig.tie_radius
     out: str = "results"
@@ -400,6 +401,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         turn_penalty=config.turn_penalty,
         shifts=config.shifts,
         oblique=config.oblique,
+        select_oblique=config.select_oblique,
         tie_margin=config.tie_margin,
         tie_radius=config.tie_radius,
     )

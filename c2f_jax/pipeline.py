@@ -67,6 +67,10 @@ class RecognizerConfig:
     also voxelized turned by each of these angles (its points rotated about the sensor, not the
     grid), and the overlap head verifies those views too (not the selection): crossings of
     roads that meet at angles between the quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications.
+    ``select_oblique`` (default True since the thirteenth session; False: the twelfth's): the
+    oblique views' descriptors also join the selection, ``turn_penalty`` added, as the turned
+    ones do (four more descriptors per query); it needs ``describe_turns = 1`` and a
+    descriptor config that pools no turns.
     ``tie_margin`` (``cf``; default 0.05; 0: off, the paper) and ``tie_radius`` (metres, default
     10): among the candidates whose tau is within ``tie_margin`` of the best, those whose
     structure a phase correlation aligns with the query's within ``tie_radius`` come first
@@ -89,6 +93,7 @@ class RecognizerConfig:
     turn_penalty: float = 0.05
     shifts: tuple[float, ...] = (-4.0, 4.0)
     oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
+    select_oblique: bool = True
     tie_margin: float = 0.05
     tie_radius: float = 10.0
 
@@ -118,6 +123,11 @@ class RecognizerConfig:
                 f"shifts={self.shifts} compares the descriptors of single views: "
                 f"describe_turns={self.describe_turns} needs shifts=()"
             )
+        if self.selects_oblique and self.describe_turns > 1:
+            raise ValueError(
+                f"select_oblique compares the descriptors of single views: "
+                f"describe_turns={self.describe_turns} needs select_oblique=False"
+            )
         if not self.turn_penalty >= 0:
             raise ValueError(f"turn_penalty must be >= 0, got {self.turn_penalty}")
         if not (self.tie_margin >= 0 and self.tie_radius > 0):
@@ -127,6 +137,11 @@ class RecognizerConfig:
             )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
+
+    @property
+    def selects_oblique(self) -> bool:
+        """Whether oblique views join the selection (``select_oblique`` and any ``oblique``)."""
+        return self.select_oblique and bool(self.oblique)
 
     @property
     def aligns(self) -> bool:
@@ -302,7 +317,7 @@ class PlaceRecognizer:
                 f"{self.model_config.name!r} already pools {pooled} turned views; "
                 f"pass select_turns=1"
             )
-        if config.shifts and pooled > 1:
+        if (config.shifts or config.selects_oblique) and pooled > 1:
             raise ValueError(
                 f"shifts={config.shifts}: the descriptor of config {self.model_config.name!r} "
                 f"pools {pooled} turned views; pass shifts=()"
@@ -322,7 +337,10 @@ class PlaceRecognizer:
         self._offsets = np.array(moves, np.float32)
         penalty = np.zeros(config.select_turns + len(config.shifts), np.float32)
         penalty[1 : config.select_turns] = config.turn_penalty
-        self._penalty = jnp.asarray(penalty)  # per probe view: as it is, turned, shifted
+        if config.selects_oblique:
+            penalty = np.concatenate([penalty, np.full(len(config.oblique), config.turn_penalty)])
+        # per probe view: as it is, turned, shifted (, oblique)
+        self._penalty = jnp.asarray(penalty, jnp.float32)
 
     def __len__(self) -> int:
         return self._store.size
@@ -415,12 +433,12 @@ class PlaceRecognizer:
         """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV
         feature and database keys, the views the overlap head verifies (``verify_turns`` turned
         ones, the shifted ones, the oblique ones) and the keys + the selection's probe
-        (:meth:`_with_probe`, which leaves the oblique views out)."""
+        (:meth:`_with_probe`; the oblique views only with ``select_oblique``)."""
         bevs = self._voxelize(scan, timings, shifted=True)
         views, keys = self._embed(bevs[0], timings)
         extra = self._encode_shifted(bevs[1:], timings)
-        shifted = extra[: len(self.config.shifts)]
-        probed = self._with_probe(views, shifted, keys, timings)
+        moved = extra if self.config.selects_oblique else extra[: len(self.config.shifts)]
+        probed = self._with_probe(views, moved, keys, timings)
         if self.config.aligns:
             oblique = bevs[1 + len(self.config.shifts) :]
             structure = jnp.concatenate([bevs[:1], oblique])
@@ -428,12 +446,13 @@ class PlaceRecognizer:
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
 
-    def _with_probe(self, views, shifted, keys, timings) -> dict:
+    def _with_probe(self, views, moved, keys, timings) -> dict:
         """``keys`` + ``"probe"``, the query descriptors the selection compares (``[V, D]``: as
-        it is, the other ``select_turns`` views, the shifted views; not stored in the database),
-        and ``"penalty"`` ``[V]``, added to each view's distance (fixed by the config)."""
+        it is, the other ``select_turns`` views, the ``moved`` ones: shifted, then oblique; not
+        stored in the database), and ``"penalty"`` ``[V]``, added to each view's distance
+        (fixed by the config)."""
         step = self._turns // self.config.select_turns
-        extra = jnp.concatenate([views[step::step], shifted])
+        extra = jnp.concatenate([views[step::step], moved])
         probe = keys["desc"][None]
         if len(extra):
             described = _timed(timings, "describe", self.network.describe, self.params, extra)

@@ -218,7 +218,7 @@ def test_a_pooling_descriptor_refuses_summed_turns():
         PlaceRecognizer(
             net,
             net.init(jax.random.key(0)),
-            RecognizerConfig(describe_turns=2, select_turns=1, shifts=()),
+            RecognizerConfig(describe_turns=2, select_turns=1, shifts=(), oblique=()),
         )
     with pytest.raises(ValueError, match="select_turns=1"):
         PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig())
@@ -245,7 +245,9 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
         rec = PlaceRecognizer(
             net,
             params,
-            RecognizerConfig(verify_turns=1, describe_turns=turns, select_turns=1, shifts=()),
+            RecognizerConfig(
+                verify_turns=1, describe_turns=turns, select_turns=1, shifts=(), oblique=()
+            ),
         )
         return np.asarray(rec.embed(cloud)[1])
 
@@ -380,7 +382,9 @@ def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
     a = np.radians(45.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
-    cfg = RecognizerConfig(mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), oblique=(45.0,))
+    cfg = RecognizerConfig(
+        mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), oblique=(45.0,), select_oblique=False
+    )
     rec = PlaceRecognizer(net, params, cfg)
     plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, oblique=()))
     for cloud in clouds:
@@ -410,3 +414,28 @@ def test_shifts_are_metres():
         RecognizerConfig(oblique=(float("inf"),))
     with pytest.raises(ValueError, match="shifts=()"):
         RecognizerConfig(describe_turns=2, select_turns=1)
+    with pytest.raises(ValueError, match="select_oblique=False"):
+        RecognizerConfig(describe_turns=2, select_turns=1, shifts=())
+    RecognizerConfig(describe_turns=2, select_turns=1, shifts=(), select_oblique=False)
+
+
+def test_select_oblique_finds_a_scan_seen_turned_between_quarter_turns():
+    """With ``select_oblique``, the query's oblique views join the probe (``turn_penalty``
+    added): database scan 3 seen turned -45 degrees is selected first, at about the penalty,
+    which the selection without them does not achieve."""
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    a = np.radians(45.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
+    cfg = RecognizerConfig(mode="cf", k=3, num_ranked=4, exclude=0, shifts=(), oblique=(45.0,))
+    rec = PlaceRecognizer(net, params, cfg)
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, select_oblique=False))
+    for cloud in clouds:
+        rec.add(cloud)
+        plain.add(cloud)
+    result, before = rec.query(turned), plain.query(turned)
+    assert result.candidates[0] == 3
+    assert result.distances[0] == pytest.approx(cfg.turn_penalty, abs=0.02)
+    assert before.distances[0] > result.distances[0] + 0.02
+    assert rec._penalty.shape == (cfg.select_turns + 1,)

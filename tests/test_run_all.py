@@ -25,6 +25,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         turn_penalty=0.05,
         shifts=(),
         oblique=(),
+        select_oblique=False,
         tie_margin=0.0,
         tie_radius=10.0,
         out=tmp_path,
@@ -68,6 +69,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"shifts": (-4.0, 4.0)},
         {"oblique": (45.0,)},
         {"tie_margin": 0.05},
+        {"select_oblique": True},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
@@ -100,3 +102,13 @@ def test_shift_and_oblique_options_parse_numbers():
     assert parser.parse_args([]).oblique == (45.0, 135.0, 225.0, 315.0)
     assert parser.parse_args(["--oblique=none"]).oblique == ()
     assert parser.parse_args(["--oblique=45,135"]).oblique == (45.0, 135.0)
+
+
+def test_select_oblique_option_parses_true_and_false():
+    parser = argparse.ArgumentParser()
+    run_all.add_turn_options(parser)
+    assert parser.parse_args([]).select_oblique is True
+    assert parser.parse_args(["--select-oblique", "false"]).select_oblique is False
+    assert parser.parse_args(["--select-oblique", "yes"]).select_oblique is True
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--select-oblique", "maybe"])
