@@ -270,10 +270,12 @@ def _kernels(network):
 
     @jax.jit
     def structure_views(bevs):
-        """Spectra of the structure of ``bevs[0]`` under every quarter turn and of ``bevs[1:]``."""
+        """``(packed structure of bevs[0], spectra of it under every quarter turn and of
+        bevs[1:])``: the query's database key and its views for the tie-break, one pass."""
         images = alignment.structure_image(bevs, network.config.voxel)
         turned = jnp.stack([jnp.rot90(images[0], t) for t in range(4)])
-        return alignment.view_spectra(jnp.concatenate([turned, images[1:]]))
+        spectra = alignment.view_spectra(jnp.concatenate([turned, images[1:]]))
+        return alignment.pack(images[0]), spectra
 
     @jax.jit
     def align_at(spectra, structures, idx):
@@ -384,11 +386,14 @@ class PlaceRecognizer:
         desc = _timed(timings, "describe", self._describe, self.params, views)
         return views[0], desc[0]
 
-    def _embed(self, bev, timings: dict[str, float], turns: int | None = None):
-        """:meth:`_embed_bev` + the database keys ``{"desc": [D]}`` (+ ``"union": [D]``)."""
+    def _embed(
+        self, bev, timings: dict[str, float], turns: int | None = None, structure: bool = True
+    ):
+        """:meth:`_embed_bev` + the database keys ``{"desc": [D]}`` (+ ``"union": [D]``, and
+        ``"structure"`` when aligning, unless ``structure=False``: the caller adds it)."""
         views, desc = self._embed_bev(bev, timings, turns)
         keys = {"desc": desc}
-        if self.config.aligns:
+        if structure and self.config.aligns:
             keys["structure"] = _timed(timings, "align", self._structure, bev[None])[0]
         if self.config.union_turns > 1:
             union = _timed(timings, "describe", self._describe_union, self.params, views[None])
@@ -435,14 +440,17 @@ class PlaceRecognizer:
         ones, the shifted ones, the oblique ones) and the keys + the selection's probe
         (:meth:`_with_probe`; the oblique views only with ``select_oblique``)."""
         bevs = self._voxelize(scan, timings, shifted=True)
-        views, keys = self._embed(bevs[0], timings)
-        extra = self._encode_shifted(bevs[1:], timings)
-        moved = extra if self.config.selects_oblique else extra[: len(self.config.shifts)]
-        probed = self._with_probe(views, moved, keys, timings)
+        views, keys = self._embed(bevs[0], timings, structure=False)
+        spectra = None
         if self.config.aligns:
             oblique = bevs[1 + len(self.config.shifts) :]
             structure = jnp.concatenate([bevs[:1], oblique])
-            probed["structure_views"] = _timed(timings, "align", self._structure_views, structure)
+            keys["structure"], spectra = _timed(timings, "align", self._structure_views, structure)
+        extra = self._encode_shifted(bevs[1:], timings)
+        moved = extra if self.config.selects_oblique else extra[: len(self.config.shifts)]
+        probed = self._with_probe(views, moved, keys, timings)
+        if spectra is not None:
+            probed["structure_views"] = spectra
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
 
