@@ -134,6 +134,9 @@ def get_config() -> ml_collections.ConfigDict:
     # + the query seen from its sensor moved that many metres along x (RecognizerConfig.shifts),
     # approximated on cached grids by whole cells; (): none
     c.stage3.rank_shifts = ()
+    # + the query turned by each of these degrees (RecognizerConfig.oblique, select_oblique),
+    # re-voxelized from the cached grids' occupied cells; (): none
+    c.stage3.rank_oblique = ()
     c.stage3.rank_val_queries = 150
     c.stage3.val_pairs = 96
     c.stage3.log_every = 10

@@ -12,6 +12,7 @@ from c2f_jax import metrics
 from c2f_jax.config import get_config
 from c2f_jax.training import steps
 from c2f_jax.training.cache import load_scan_set
+from c2f_jax.training.evaluate import turned_grids
 from c2f_jax.training.head import FeaturePairs
 from c2f_jax.training.losses import listwise_softmax
 from c2f_jax.training.ranking import (
@@ -24,7 +25,7 @@ from c2f_jax.training.ranking import (
     shift_cells,
     view_penalties,
 )
-from c2f_jax.voxelize import shift_grid
+from c2f_jax.voxelize import shift_grid, voxelize_shifted
 
 TINY = get_config("tiny")
 
@@ -112,6 +113,42 @@ def test_ranking_views_hold_the_shifted_queries(scans, ranked):
     moved = shift_grid(scans.bev(data.lists.queries[:3]), cells[0])
     want = np.asarray(net.encode(params, moved)).astype(np.float16)
     np.testing.assert_allclose(shifted.views[:3, 4], want, atol=2e-3)
+
+
+def test_turned_grids_turn_as_the_pipelines_oblique_views():
+    """A grid re-voxelized turned by 90 degrees is the quarter-turned grid (here exactly; a
+    re-sampled point on a cell boundary may land a voxel over) and nearly the pipeline's view
+    (``voxelize_shifted`` with that yaw); a 45-degree turn and back keeps most cells."""
+    rng = np.random.default_rng(3)
+    points = rng.uniform([-40, -40, -3], [40, 40, 2], (3000, 3)).astype(np.float32)
+    grid = np.asarray(voxelize_shifted(points, np.ones(len(points), bool), [(0, 0, 0)], TINY.voxel))
+    pipeline = np.asarray(
+        voxelize_shifted(points, np.ones(len(points), bool), [(0, 0, np.pi / 2)], TINY.voxel)
+    )
+    turned = turned_grids(grid, TINY.voxel, 90.0)
+    np.testing.assert_array_equal(turned, np.rot90(grid, -1, (1, 2)))
+    assert np.mean(turned == pipeline) > 0.97
+    oblique = turned_grids(grid, TINY.voxel, 45.0)
+    back = turned_grids(oblique, TINY.voxel, -45.0)
+    assert 0.8 < oblique.sum() / grid.sum() < 1.6
+    assert (back & grid).sum() > 0.5 * grid.sum()
+
+
+def test_oblique_probes_follow_the_shifted_ones_penalised_as_turns(scans, ranked):
+    """Oblique views come last in a query's probe and in its verified views; one turned 90
+    degrees is the quarter-turned view; they select with the turned views' penalty."""
+    net, params, desc, data = ranked
+    queries = revisit_queries(scans)[:5]
+    cells = shift_cells(net, (4.0,))
+    probes = probe_descriptors(net, params, scans, queries, desc, 4, cells, (45.0, 90.0))
+    assert probes.shape == (len(queries), 7, desc.shape[1])
+    np.testing.assert_allclose(probes[:, 6], probes[:, 3], atol=1e-5)
+    assert not np.allclose(probes[:, 5], probes[:, 0], atol=1e-3)
+    np.testing.assert_array_equal(view_penalties(4, 1, 0.3, 2), [0, 0.3, 0.3, 0.3, 0, 0.3, 0.3])
+    oblique = RankingData(net, params, scans, data.feats, data.lists, (), (90.0,))
+    assert oblique.views.shape == (len(data), 5, *TINY.feature_shape)
+    same = np.isclose(oblique.views[:, 4], oblique.views[:, 3], atol=2e-3).all(axis=(1, 2, 3))
+    assert same.mean() > 0.9  # re-sampled points on a cell boundary may move a voxel over
 
 
 def test_injected_lists_hold_a_positive_and_a_negative(scans, ranked):

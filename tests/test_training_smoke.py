@@ -100,8 +100,12 @@ def test_stage2_with_turned_queries_validates_both_selections(tmp_path):
         loop.train_and_evaluate(c, tmp_path / "other")
 
 
-@pytest.mark.parametrize("select_turns, shifts", [(1, ()), (4, (-4.0, 4.0))])
-def test_stage3_with_the_ranking_term_selects_by_choice_recall(tmp_path, select_turns, shifts):
+@pytest.mark.parametrize(
+    "select_turns, shifts, oblique", [(1, (), ()), (4, (-4.0, 4.0), (45.0, 315.0))]
+)
+def test_stage3_with_the_ranking_term_selects_by_choice_recall(
+    tmp_path, select_turns, shifts, oblique
+):
     c = _tiny(tmp_path)
     c.stages = "3"
     c.data.train = "synthetic:3:120"
@@ -109,6 +113,7 @@ def test_stage3_with_the_ranking_term_selects_by_choice_recall(tmp_path, select_
     c.stage3.rank_weight = 1.0
     c.stage3.rank_select_turns = select_turns
     c.stage3.rank_shifts = shifts
+    c.stage3.rank_oblique = oblique
     c.stage3.rank_pool, c.stage3.rank_candidates, c.stage3.rank_val_queries = 4, 3, 5
     results = loop.train_and_evaluate(c, tmp_path / "run")
     assert results["stage3"]["best_step"] == 2

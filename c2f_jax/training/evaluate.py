@@ -6,7 +6,7 @@ import numpy as np
 
 from c2f_jax import metrics
 from c2f_jax.model import Network
-from c2f_jax.training.cache import ScanSet
+from c2f_jax.training.cache import ScanSet, augment_bev
 from c2f_jax.training.data import PairSampler
 from c2f_jax.training.supervision import map_iou
 from c2f_jax.voxelize import shift_grid
@@ -62,18 +62,35 @@ def padded_map(fn, items: np.ndarray, chunk: int) -> np.ndarray:
 
 
 def encode_set(
-    net: Network, params, scans: ScanSet, batch: int = 32, turn: int = 0, shift: int = 0
+    net: Network,
+    params,
+    scans: ScanSet,
+    batch: int = 32,
+    turn: int = 0,
+    shift: int = 0,
+    yaw: float = 0.0,
 ):
     """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan seen from
     its sensor moved ``shift`` whole cells along x (:func:`~c2f_jax.voxelize.shift_grid`), then
-    turned by ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` does)."""
+    turned by ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` does),
+    then by ``yaw`` degrees (:func:`turned_grids`)."""
     feats, masks = [], []
     for start in range(0, len(scans), batch):
         bev = scans.bev(np.arange(start, min(start + batch, len(scans))))
         bev = np.rot90(shift_grid(bev, shift) if shift else bev, turn, (1, 2))
+        if yaw:
+            bev = turned_grids(bev, net.config.voxel, yaw, seed=start)
         feats.append(padded_map(lambda b: net.encode(params, b), bev, batch))
         masks.append(padded_map(net.feature_mask, bev, batch))
     return np.concatenate(feats), np.concatenate(masks)
+
+
+def turned_grids(bev: np.ndarray, voxel, degrees: float, seed: int = 0) -> np.ndarray:
+    """Occupancy ``[B, X, Y, Z]`` as the sensor turned ``degrees`` counter-clockwise sees it (the
+    pipeline's ``oblique`` views, ``voxelize_shifted`` with that yaw), for grids whose points are
+    gone: each occupied voxel re-sampled by :func:`~c2f_jax.training.cache.augment_bev`."""
+    rng = np.random.default_rng(seed)
+    return np.stack([augment_bev(b, voxel, rng, -np.radians(degrees)) for b in bev])
 
 
 def descriptors(net: Network, params: dict, feats: np.ndarray, chunk: int = 64) -> np.ndarray:

@@ -300,10 +300,11 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     c = config.stage3
     (scans, pairs), (val_scans, val_pairs) = train, val
     shifts = shift_cells(net, c.get("rank_shifts", ()))
-    lists = _lists(net, params, scans, pairs, c, shifts, inject=True)
-    rank = RankingData(net, params, scans, pairs.feats, lists, shifts)
-    val_lists = _lists(net, params, val_scans, val_pairs, c, shifts, inject=False)
-    val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists, shifts)
+    oblique = tuple(float(a) for a in c.get("rank_oblique", ()))
+    lists = _lists(net, params, scans, pairs, c, shifts, oblique, inject=True)
+    rank = RankingData(net, params, scans, pairs.feats, lists, shifts, oblique)
+    val_lists = _lists(net, params, val_scans, val_pairs, c, shifts, oblique, inject=False)
+    val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists, shifts, oblique)
     rows = step_rng(config.seed, 108, 0).permutation(len(val_rank))[: c.rank_val_queries]
     print(
         f"stage 3 ranking: {len(rank)} training lists ({int(lists.injected.sum())} with the "
@@ -322,22 +323,24 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     return ranked_batch, ranked_validate
 
 
-def _lists(net, params, scans, pairs, c, shifts: tuple[int, ...], inject: bool):
+def _lists(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique, inject: bool):
     """Candidate lists as the pipeline selects them: ``stage3.rank_select_turns`` query views
-    (1: the scan as it is), ``stage3.rank_turn_penalty`` added for a turned one, and the views
-    moved by ``shifts`` cells (``stage3.rank_shifts``, :func:`shift_cells`)."""
+    (1: the scan as it is), ``stage3.rank_turn_penalty`` added for a turned one, the views
+    moved by ``shifts`` cells (``stage3.rank_shifts``, :func:`shift_cells`) and those turned by
+    ``oblique`` degrees (``stage3.rank_oblique``, penalised as turned views)."""
     desc = pairs.descriptors(net, params)
     turns, probes, penalty = c.get("rank_select_turns", 1), None, c.get("rank_turn_penalty", 0.0)
-    if turns > 1 or shifts:
+    if turns > 1 or shifts or oblique:
         if net.config.descriptor.turns > 1:
             raise ValueError(
-                f"stage3.rank_select_turns={turns}, rank_shifts={tuple(c.rank_shifts)} need a "
-                f"descriptor that pools no turns (descriptor.turns={net.config.descriptor.turns})"
-                "; use 1 and ()"
+                f"stage3.rank_select_turns={turns}, rank_shifts={tuple(c.rank_shifts)}, "
+                f"rank_oblique={oblique} need a descriptor that pools no turns "
+                f"(descriptor.turns={net.config.descriptor.turns}); use 1, () and ()"
             )
         queries = revisit_queries(scans)
-        probes = (queries, probe_descriptors(net, params, scans, queries, desc, turns, shifts))
-        penalty = view_penalties(turns, len(shifts), penalty)
+        views = probe_descriptors(net, params, scans, queries, desc, turns, shifts, oblique)
+        probes = (queries, views)
+        penalty = view_penalties(turns, len(shifts), penalty, len(oblique))
     return candidate_lists(
         desc, scans, c.rank_pool, inject=inject, probes=probes, turn_penalty=penalty
     )

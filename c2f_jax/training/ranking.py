@@ -9,8 +9,9 @@ are pushed to rank the candidates within 10 m above the others.
 
 Candidate lists follow the evaluation protocol (:func:`candidate_lists`): the database of a
 query is its own sequence up to ``exclude_frames`` source frames earlier; with
-``stage3.rank_select_turns`` and ``stage3.rank_shifts`` they are selected and verified as
-``RecognizerConfig.select_turns`` and ``shifts`` select and verify.
+``stage3.rank_select_turns``, ``stage3.rank_shifts`` and ``stage3.rank_oblique`` they are
+selected and verified as ``RecognizerConfig.select_turns``, ``shifts`` and ``oblique`` (with
+``select_oblique``) select and verify.
 """
 
 from __future__ import annotations
@@ -58,18 +59,21 @@ def shift_cells(net: Network, shifts) -> tuple[int, ...]:
     return tuple(int(round(float(s) / size)) for s in shifts)
 
 
-def view_penalties(turns: int, shifts: int, turn_penalty: float) -> np.ndarray:
-    """``[turns + shifts]`` distance penalty of each probe view: 0 as it is, ``turn_penalty``
-    turned, 0 shifted (the pipeline's per-view penalties)."""
-    penalty = np.zeros(turns + shifts)
+def view_penalties(turns: int, shifts: int, turn_penalty: float, oblique: int = 0) -> np.ndarray:
+    """``[turns + shifts + oblique]`` distance penalty of each probe view: 0 as it is,
+    ``turn_penalty`` turned, 0 shifted, ``turn_penalty`` oblique (the pipeline's)."""
+    penalty = np.zeros(turns + shifts + oblique)
     penalty[1:turns] = turn_penalty
+    penalty[turns + shifts :] = turn_penalty
     return penalty
 
 
-def query_moves(turns: int, shifts: tuple[int, ...]) -> list[dict[str, int]]:
+def query_moves(turns: int, shifts: tuple[int, ...], oblique=()) -> list[dict]:
     """:func:`~c2f_jax.training.evaluate.encode_set` arguments of a query's extra views: each
-    quarter turn of ``quarter_turns(turns)`` but the first, then each shift of ``shifts`` cells."""
-    return [dict(turn=t) for t in quarter_turns(turns)[1:]] + [dict(shift=c) for c in shifts]
+    quarter turn of ``quarter_turns(turns)`` but the first, each shift of ``shifts`` cells, then
+    each turn by ``oblique`` degrees (the pipeline's order)."""
+    moves: list[dict] = [dict(turn=t) for t in quarter_turns(turns)[1:]]
+    return moves + [dict(shift=c) for c in shifts] + [dict(yaw=float(a)) for a in oblique]
 
 
 def probe_descriptors(
@@ -80,13 +84,15 @@ def probe_descriptors(
     desc: np.ndarray,
     turns: int,
     shifts: tuple[int, ...] = (),
+    oblique=(),
 ) -> np.ndarray:
-    """``[Q, turns + S, D]`` descriptors of the ``queries`` turned by ``quarter_turns(turns)``,
-    then seen from their sensor moved by each of ``shifts`` cells (:func:`shift_cells`), as the
-    pipeline's selection describes a query (view 0: ``desc`` as it is)."""
+    """``[Q, turns + S + O, D]`` descriptors of the ``queries`` turned by
+    ``quarter_turns(turns)``, seen from their sensor moved by each of ``shifts`` cells
+    (:func:`shift_cells`), then turned by each of ``oblique`` degrees, as the pipeline's
+    selection describes a query (view 0: ``desc`` as it is)."""
     views = [desc[queries]]
     subset = scans.subset(queries)
-    for move in query_moves(turns, shifts):
+    for move in query_moves(turns, shifts, oblique):
         feats, _ = encode_set(net, params, subset, **move)
         views.append(descriptors(net, params, feats[:, None]))
     return np.stack(views, axis=1)
@@ -158,15 +164,17 @@ class RankingData:
     """Listwise batches on precomputed features: a pure function of ``(seed, step)``.
 
     ``feats [N, h, w, C]`` are the scans as they are (candidates); each list's query is also
-    held turned by every quarter turn, then moved by each of ``shifts`` cells
-    (:func:`shift_cells`): ``views [Q, 4 + S, h, w, C]``, float16, the views the pipeline
-    verifies.
+    held turned by every quarter turn, moved by each of ``shifts`` cells (:func:`shift_cells`)
+    and turned by each of ``oblique`` degrees: ``views [Q, 4 + S + O, h, w, C]``, float16, the
+    views the pipeline verifies.
     """
 
-    def __init__(self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists, shifts=()):
+    def __init__(
+        self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists, shifts=(), oblique=()
+    ):
         self.feats, self.lists = feats, lists
         views = [feats[lists.queries].astype(np.float16)]
-        for move in query_moves(TURNS, shifts):
+        for move in query_moves(TURNS, shifts, oblique):
             f, _ = encode_set(net, params, scans.subset(lists.queries), **move)
             views.append(f.astype(np.float16))
         self.views = np.stack(views, axis=1)
