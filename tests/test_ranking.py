@@ -21,6 +21,7 @@ from c2f_jax.training.ranking import (
     choice_recall,
     choose_subset,
     probe_descriptors,
+    query_views,
     revisit_queries,
     shift_cells,
     view_penalties,
@@ -43,7 +44,13 @@ def ranked(scans):
     pairs = FeaturePairs(net, params, scans)
     desc = pairs.descriptors(net, params)
     lists = candidate_lists(desc, scans, k=6, inject=True)
-    return net, params, desc, RankingData(net, params, scans, pairs.feats, lists)
+    views = query_views(net, params, scans, pairs.feats, revisit_queries(scans))
+    return net, params, desc, RankingData(pairs.feats, lists, views)
+
+
+def views_of(net, params, scans, data, shifts=(), oblique=()):
+    """The revisit queries' views with ``shifts`` / ``oblique``, on ``data``'s features."""
+    return query_views(net, params, scans, data.feats, revisit_queries(scans), shifts, oblique)
 
 
 def test_lists_follow_the_evaluation_protocol(scans, ranked):
@@ -64,9 +71,9 @@ def test_lists_follow_the_evaluation_protocol(scans, ranked):
 def test_turned_lists_select_by_the_nearest_view(scans, ranked):
     """With probes, a list is the top k of the smallest distance over the query's views,
     ``turn_penalty`` added for a turned one; one view per query gives the plain lists."""
-    net, params, desc, _ = ranked
+    net, params, desc, data = ranked
     queries = revisit_queries(scans)
-    probes = probe_descriptors(net, params, scans, queries, desc, 4)
+    probes = probe_descriptors(net, params, views_of(net, params, scans, data), desc, 4)
     assert probes.shape == (len(queries), 4, desc.shape[1])
     np.testing.assert_array_equal(probes[:, 0], desc[queries])
     assert not np.allclose(probes[:, 1], probes[:, 0], atol=1e-3)
@@ -90,16 +97,21 @@ def test_turned_lists_select_by_the_nearest_view(scans, ranked):
 def test_shifted_probes_are_the_descriptors_of_the_moved_grids(scans, ranked):
     """Shifted views follow the turned ones, are described from the grid moved by whole cells,
     and select with no penalty (the pipeline's per-view penalties)."""
-    net, params, desc, _ = ranked
+    net, params, desc, data = ranked
     cell = TINY.voxel.cell_size[0]
     cells = shift_cells(net, (-4.0, 4.0))
     assert cells == (-round(4.0 / cell), round(4.0 / cell)) and cells[1] > 0
-    queries = revisit_queries(scans)[:6]
-    probes = probe_descriptors(net, params, scans, queries, desc, 2, cells)
+    views = views_of(net, params, scans, data, cells)
+    probes = probe_descriptors(net, params, views, desc, 2)
+    queries = views.queries
     assert probes.shape == (len(queries), 4, desc.shape[1])
-    moved = shift_grid(scans.bev(queries), cells[1])
+    np.testing.assert_array_equal(probes[:, 0], desc[queries])
+    turned = np.rot90(scans.bev(queries[:6]), 2, (1, 2))
+    want = np.asarray(net.describe(params, net.encode(params, turned)[:, None]))
+    np.testing.assert_allclose(probes[:6, 1], want, atol=2e-3)  # float16 features
+    moved = shift_grid(scans.bev(queries[:6]), cells[1])
     want = np.asarray(net.describe(params, net.encode(params, moved)[:, None]))
-    np.testing.assert_allclose(probes[:, 3], want, atol=1e-5)
+    np.testing.assert_allclose(probes[:6, 3], want, atol=2e-3)
     np.testing.assert_array_equal(view_penalties(2, 2, 0.3), [0.0, 0.3, 0.0, 0.0])
     np.testing.assert_array_equal(view_penalties(4, 0, 0.3), [0.0, 0.3, 0.3, 0.3])
 
@@ -107,7 +119,7 @@ def test_shifted_probes_are_the_descriptors_of_the_moved_grids(scans, ranked):
 def test_ranking_views_hold_the_shifted_queries(scans, ranked):
     net, params, _, data = ranked
     cells = shift_cells(net, (4.0,))
-    shifted = RankingData(net, params, scans, data.feats, data.lists, cells)
+    shifted = RankingData(data.feats, data.lists, views_of(net, params, scans, data, cells))
     assert shifted.views.shape == (len(data), 5, *TINY.feature_shape)
     np.testing.assert_array_equal(shifted.views[:, :4], data.views)
     moved = shift_grid(scans.bev(data.lists.queries[:3]), cells[0])
@@ -138,17 +150,33 @@ def test_oblique_probes_follow_the_shifted_ones_penalised_as_turns(scans, ranked
     """Oblique views come last in a query's probe and in its verified views; one turned 90
     degrees is the quarter-turned view; they select with the turned views' penalty."""
     net, params, desc, data = ranked
-    queries = revisit_queries(scans)[:5]
     cells = shift_cells(net, (4.0,))
-    probes = probe_descriptors(net, params, scans, queries, desc, 4, cells, (45.0, 90.0))
-    assert probes.shape == (len(queries), 7, desc.shape[1])
-    np.testing.assert_allclose(probes[:, 6], probes[:, 3], atol=1e-5)
+    views = views_of(net, params, scans, data, cells, (45.0, 90.0))
+    probes = probe_descriptors(net, params, views, desc, 4)
+    assert probes.shape == (len(views.queries), 7, desc.shape[1])
+    close = np.isclose(probes[:, 6], probes[:, 3], atol=2e-3).all(axis=1)
+    assert close.mean() > 0.9  # re-sampled points on a cell boundary may move a voxel over
     assert not np.allclose(probes[:, 5], probes[:, 0], atol=1e-3)
     np.testing.assert_array_equal(view_penalties(4, 1, 0.3, 2), [0, 0.3, 0.3, 0.3, 0, 0.3, 0.3])
-    oblique = RankingData(net, params, scans, data.feats, data.lists, (), (90.0,))
+    oblique = RankingData(data.feats, data.lists, views_of(net, params, scans, data, (), (90.0,)))
     assert oblique.views.shape == (len(data), 5, *TINY.feature_shape)
     same = np.isclose(oblique.views[:, 4], oblique.views[:, 3], atol=2e-3).all(axis=(1, 2, 3))
     assert same.mean() > 0.9  # re-sampled points on a cell boundary may move a voxel over
+
+
+def test_ranking_views_are_the_selections_views(scans, ranked):
+    """A list query's verified views are the rows of the views that selected it (encoded
+    once), and a scan without views is a clear error."""
+    net, params, _, data = ranked
+    views = views_of(net, params, scans, data, (), (45.0,))
+    ranking = RankingData(data.feats, data.lists, views)
+    rows = views.rows(data.lists.queries)
+    np.testing.assert_array_equal(ranking.views, views.feats[rows])
+    np.testing.assert_array_equal(views.queries[rows], data.lists.queries)
+    np.testing.assert_array_equal(ranking.views[:, :4], data.views)
+    not_a_query = np.setdiff1d(np.arange(len(scans)), views.queries)[:1]
+    with pytest.raises(KeyError, match="no encoded query views"):
+        views.rows(not_a_query)
 
 
 def test_injected_lists_hold_a_positive_and_a_negative(scans, ranked):

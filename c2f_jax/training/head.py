@@ -38,6 +38,7 @@ from c2f_jax.training.ranking import (
     candidate_lists,
     choice_recall,
     probe_descriptors,
+    query_views,
     revisit_queries,
     shift_cells,
     view_penalties,
@@ -301,10 +302,9 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     (scans, pairs), (val_scans, val_pairs) = train, val
     shifts = shift_cells(net, c.get("rank_shifts", ()))
     oblique = tuple(float(a) for a in c.get("rank_oblique", ()))
-    lists = _lists(net, params, scans, pairs, c, shifts, oblique, inject=True)
-    rank = RankingData(net, params, scans, pairs.feats, lists, shifts, oblique)
-    val_lists = _lists(net, params, val_scans, val_pairs, c, shifts, oblique, inject=False)
-    val_rank = RankingData(net, params, val_scans, val_pairs.feats, val_lists, shifts, oblique)
+    rank = _ranking_data(net, params, scans, pairs, c, shifts, oblique, inject=True)
+    val_rank = _ranking_data(net, params, val_scans, val_pairs, c, shifts, oblique, inject=False)
+    lists = rank.lists
     rows = step_rng(config.seed, 108, 0).permutation(len(val_rank))[: c.rank_val_queries]
     print(
         f"stage 3 ranking: {len(rank)} training lists ({int(lists.injected.sum())} with the "
@@ -323,13 +323,15 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     return ranked_batch, ranked_validate
 
 
-def _lists(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique, inject: bool):
-    """Candidate lists as the pipeline selects them: ``stage3.rank_select_turns`` query views
-    (1: the scan as it is), ``stage3.rank_turn_penalty`` added for a turned one, the views
-    moved by ``shifts`` cells (``stage3.rank_shifts``, :func:`shift_cells`) and those turned by
-    ``oblique`` degrees (``stage3.rank_oblique``, penalised as turned views)."""
+def _ranking_data(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique, inject: bool):
+    """:class:`RankingData` on candidate lists selected as the pipeline selects them:
+    ``stage3.rank_select_turns`` query views (1: the scan as it is), ``stage3.rank_turn_penalty``
+    added for a turned one, the views moved by ``shifts`` cells (``stage3.rank_shifts``,
+    :func:`shift_cells`) and those turned by ``oblique`` degrees (``stage3.rank_oblique``,
+    penalised as turned views). Each query's views are encoded once, for both."""
     desc = pairs.descriptors(net, params)
     turns, probes, penalty = c.get("rank_select_turns", 1), None, c.get("rank_turn_penalty", 0.0)
+    views = query_views(net, params, scans, pairs.feats, revisit_queries(scans), shifts, oblique)
     if turns > 1 or shifts or oblique:
         if net.config.descriptor.turns > 1:
             raise ValueError(
@@ -337,10 +339,9 @@ def _lists(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique, injec
                 f"rank_oblique={oblique} need a descriptor that pools no turns "
                 f"(descriptor.turns={net.config.descriptor.turns}); use 1, () and ()"
             )
-        queries = revisit_queries(scans)
-        views = probe_descriptors(net, params, scans, queries, desc, turns, shifts, oblique)
-        probes = (queries, views)
+        probes = (views.queries, probe_descriptors(net, params, views, desc, turns))
         penalty = view_penalties(turns, len(shifts), penalty, len(oblique))
-    return candidate_lists(
+    lists = candidate_lists(
         desc, scans, c.rank_pool, inject=inject, probes=probes, turn_penalty=penalty
     )
+    return RankingData(pairs.feats, lists, views)

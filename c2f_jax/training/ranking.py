@@ -11,7 +11,8 @@ Candidate lists follow the evaluation protocol (:func:`candidate_lists`): the da
 query is its own sequence up to ``exclude_frames`` source frames earlier; with
 ``stage3.rank_select_turns``, ``stage3.rank_shifts`` and ``stage3.rank_oblique`` they are
 selected and verified as ``RecognizerConfig.select_turns``, ``shifts`` and ``oblique`` (with
-``select_oblique``) select and verify.
+``select_oblique``) select and verify; each query's views are encoded once
+(:func:`query_views`), for both.
 """
 
 from __future__ import annotations
@@ -76,26 +77,54 @@ def query_moves(turns: int, shifts: tuple[int, ...], oblique=()) -> list[dict]:
     return moves + [dict(shift=c) for c in shifts] + [dict(yaw=float(a)) for a in oblique]
 
 
-def probe_descriptors(
+class QueryViews(NamedTuple):
+    """The views the pipeline verifies of each of ``queries`` ``[Q]`` (scan indices), encoded
+    once for the selection and the listwise batches: ``feats [Q, 4 + S + O, h, w, C]``
+    float16, the scan as it is, its three quarter turns, then ``S`` shifted and ``O`` oblique
+    views (:func:`query_moves`)."""
+
+    queries: np.ndarray
+    feats: np.ndarray
+
+    def rows(self, scan_indices: np.ndarray) -> np.ndarray:
+        """Rows of ``feats`` holding the scans ``scan_indices`` (each one of ``queries``)."""
+        row_of = {int(q): r for r, q in enumerate(self.queries)}
+        missing = [int(q) for q in scan_indices if int(q) not in row_of]
+        if missing:
+            raise KeyError(f"scans {missing[:5]} have no encoded query views")
+        return np.array([row_of[int(q)] for q in scan_indices], np.int64)
+
+
+def query_views(
     net: Network,
     params,
     scans: ScanSet,
+    feats: np.ndarray,
     queries: np.ndarray,
-    desc: np.ndarray,
-    turns: int,
     shifts: tuple[int, ...] = (),
     oblique=(),
-) -> np.ndarray:
-    """``[Q, turns + S + O, D]`` descriptors of the ``queries`` turned by
-    ``quarter_turns(turns)``, seen from their sensor moved by each of ``shifts`` cells
-    (:func:`shift_cells`), then turned by each of ``oblique`` degrees, as the pipeline's
-    selection describes a query (view 0: ``desc`` as it is)."""
-    views = [desc[queries]]
+) -> QueryViews:
+    """:class:`QueryViews` of ``queries``: view 0 from ``feats [N, h, w, C]`` (the scans as they
+    are), the others encoded from the cached grids quarter-turned, moved by ``shifts`` cells
+    (:func:`shift_cells`) and turned by ``oblique`` degrees."""
+    views = [feats[queries].astype(np.float16)]
     subset = scans.subset(queries)
-    for move in query_moves(turns, shifts, oblique):
-        feats, _ = encode_set(net, params, subset, **move)
-        views.append(descriptors(net, params, feats[:, None]))
-    return np.stack(views, axis=1)
+    for move in query_moves(TURNS, shifts, oblique):
+        f, _ = encode_set(net, params, subset, **move)
+        views.append(f.astype(np.float16))
+    return QueryViews(np.asarray(queries), np.stack(views, axis=1))
+
+
+def probe_descriptors(
+    net: Network, params, views: QueryViews, desc: np.ndarray, turns: int
+) -> np.ndarray:
+    """``[Q, turns + S + O, D]`` descriptors of the query views the pipeline's selection
+    describes: view 0 ``desc`` of the scan as it is, then the quarter turns of
+    ``quarter_turns(turns)``, the shifted and the oblique views."""
+    keep = list(quarter_turns(turns)[1:]) + list(range(TURNS, views.feats.shape[1]))
+    probes = [desc[views.queries]]
+    probes += [descriptors(net, params, views.feats[:, v, None]) for v in keep]
+    return np.stack(probes, axis=1)
 
 
 def candidate_lists(
@@ -163,21 +192,14 @@ def choose_subset(
 class RankingData:
     """Listwise batches on precomputed features: a pure function of ``(seed, step)``.
 
-    ``feats [N, h, w, C]`` are the scans as they are (candidates); each list's query is also
-    held turned by every quarter turn, moved by each of ``shifts`` cells (:func:`shift_cells`)
-    and turned by each of ``oblique`` degrees: ``views [Q, 4 + S + O, h, w, C]``, float16, the
-    views the pipeline verifies.
+    ``feats [N, h, w, C]`` are the scans as they are (candidates); ``views``
+    (:func:`query_views`) holds every list's query as the pipeline verifies it:
+    ``self.views [Q, 4 + S + O, h, w, C]``, float16.
     """
 
-    def __init__(
-        self, net: Network, params, scans: ScanSet, feats: np.ndarray, lists, shifts=(), oblique=()
-    ):
+    def __init__(self, feats: np.ndarray, lists: CandidateLists, views: QueryViews):
         self.feats, self.lists = feats, lists
-        views = [feats[lists.queries].astype(np.float16)]
-        for move in query_moves(TURNS, shifts, oblique):
-            f, _ = encode_set(net, params, scans.subset(lists.queries), **move)
-            views.append(f.astype(np.float16))
-        self.views = np.stack(views, axis=1)
+        self.views = views.feats[views.rows(lists.queries)]
 
     def __len__(self) -> int:
         return len(self.lists.queries)
