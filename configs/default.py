@@ -24,6 +24,11 @@ SESSION2_TRAIN_SOURCES = ",".join(
 )
 # six more procedural routes (street grids: crossings and revisits both ways), seventh session
 MORE_PROCEDURAL_SOURCES = ",".join(f"sim:proc{seed}:{seed}" for seed in range(1003, 1009))
+# eight more street grids and the four KITTI drives again in worlds of their own, fifteenth session
+MORE_WORLD_SOURCES = ",".join(
+    [f"sim:proc{seed}:{seed}" for seed in range(1009, 1017)]
+    + [f"sim:{seq}+revisit:{1030 + i}" for i, seq in enumerate(("01", "03", "04", "09"))]
+)
 VAL_SOURCES = "sim:proc1900:1900,sim:10+revisit:1910"
 
 

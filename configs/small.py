@@ -18,7 +18,9 @@ def get_config():
     c.model = "small"
     c.export_dir = "pretrained:small"
     c.stages = "1,2,3"
-    c.data.train = f"{default.TRAIN_SOURCES},{default.MORE_PROCEDURAL_SOURCES}"
+    c.data.train = ",".join(
+        [default.TRAIN_SOURCES, default.MORE_PROCEDURAL_SOURCES, default.MORE_WORLD_SOURCES]
+    )
     c.data.val = "sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910"
     c.data.val_stride = 5  # 1921 scans, 788 revisit queries
     c.augment.yaw_prob = 0.3  # the overlap head learns far faster on mostly native orientations
