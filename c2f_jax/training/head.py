@@ -331,14 +331,15 @@ def _ranking_data(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique
     penalised as turned views). Each query's views are encoded once, for both."""
     desc = pairs.descriptors(net, params)
     turns, probes, penalty = c.get("rank_select_turns", 1), None, c.get("rank_turn_penalty", 0.0)
+    probing = turns > 1 or bool(shifts) or bool(oblique)
+    if probing and net.config.descriptor.turns > 1:
+        raise ValueError(
+            f"stage3.rank_select_turns={turns}, rank_shifts={tuple(c.rank_shifts)}, "
+            f"rank_oblique={oblique} need a descriptor that pools no turns "
+            f"(descriptor.turns={net.config.descriptor.turns}); use 1, () and ()"
+        )
     views = query_views(net, params, scans, pairs.feats, revisit_queries(scans), shifts, oblique)
-    if turns > 1 or shifts or oblique:
-        if net.config.descriptor.turns > 1:
-            raise ValueError(
-                f"stage3.rank_select_turns={turns}, rank_shifts={tuple(c.rank_shifts)}, "
-                f"rank_oblique={oblique} need a descriptor that pools no turns "
-                f"(descriptor.turns={net.config.descriptor.turns}); use 1, () and ()"
-            )
+    if probing:
         probes = (views.queries, probe_descriptors(net, params, views, desc, turns))
         penalty = view_penalties(turns, len(shifts), penalty, len(oblique))
     lists = candidate_lists(
