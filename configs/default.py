@@ -13,10 +13,6 @@ also driven three times, in worlds of their own.
 
 import ml_collections
 
-TRAIN_SOURCES = ",".join(
-    ["sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002"]
-    + [f"sim:{seq}+revisit:{1020 + i}" for i, seq in enumerate(("01", "03", "04", "09"))]
-)
 # the sources the second session's encoder and overlap head were trained on (see TRAINING.md)
 SESSION2_TRAIN_SOURCES = ",".join(
     ["sim:proc1000:1000", "sim:proc1001:1001", "sim:proc1002:1002"]
@@ -24,11 +20,22 @@ SESSION2_TRAIN_SOURCES = ",".join(
 )
 # six more procedural routes (street grids: crossings and revisits both ways), seventh session
 MORE_PROCEDURAL_SOURCES = ",".join(f"sim:proc{seed}:{seed}" for seed in range(1003, 1009))
+
+
+def world_sources(grid_seeds: range, drive_seed: int) -> str:
+    """Street grids of the given seeds and the four KITTI training drives (three passes each)
+    in worlds ``drive_seed`` .. ``drive_seed + 3``."""
+    return ",".join(
+        [f"sim:proc{seed}:{seed}" for seed in grid_seeds]
+        + [f"sim:{seq}+revisit:{drive_seed + i}" for i, seq in enumerate(("01", "03", "04", "09"))]
+    )
+
+
+TRAIN_SOURCES = world_sources(range(1000, 1003), 1020)
 # eight more street grids and the four KITTI drives again in worlds of their own, fifteenth session
-MORE_WORLD_SOURCES = ",".join(
-    [f"sim:proc{seed}:{seed}" for seed in range(1009, 1017)]
-    + [f"sim:{seq}+revisit:{1030 + i}" for i, seq in enumerate(("01", "03", "04", "09"))]
-)
+MORE_WORLD_SOURCES = world_sources(range(1009, 1017), 1030)
+# twelve more grids and the drives in four more worlds, sixteenth session
+SIXTEENTH_WORLD_SOURCES = world_sources(range(1017, 1029), 1040)
 VAL_SOURCES = "sim:proc1900:1900,sim:10+revisit:1910"
 
 
