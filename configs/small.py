@@ -19,7 +19,12 @@ def get_config():
     c.export_dir = "pretrained:small"
     c.stages = "1,2,3"
     c.data.train = ",".join(
-        [default.TRAIN_SOURCES, default.MORE_PROCEDURAL_SOURCES, default.MORE_WORLD_SOURCES]
+        [
+            default.TRAIN_SOURCES,
+            default.MORE_PROCEDURAL_SOURCES,
+            default.MORE_WORLD_SOURCES,
+            default.SIXTEENTH_WORLD_SOURCES,
+        ]
     )
     c.data.val = "sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910"
     c.data.val_stride = 5  # 1921 scans, 788 revisit queries
@@ -32,7 +37,8 @@ def get_config():
     s2.steps, s2.batch_size, s2.warmup, s2.lr = 3000, 4, 50, 1e-3
     s2.scan_stride = 2
     s2.reduce_negatives = "sum"  # the lazy (max) form stalls at loss = margin from this init
-    s2.eval_every, s2.ckpt_every, s2.mine_every, s2.mine_after = 100, 50, 50, 50
+    # each refresh of the mining cache describes all 12,096 scans (stride 2): ~30 s, so every 200
+    s2.eval_every, s2.ckpt_every, s2.mine_every, s2.mine_after = 200, 200, 200, 50
     s2.time_budget_min = 26.0
     c.stage3.hard_fraction = 0.3  # pairs of a scan and a place its descriptor confuses it with
     c.stage3.rank_weight = 1.0  # + the listwise loss on the choice among the candidates
