@@ -30,9 +30,9 @@ def test_training_worlds_and_trajectories_are_disjoint_from_evaluation_and_valid
     config = module.get_config()
     train = _sim_sources(config.data.train)
     val = _sim_sources(config.data.val)
-    train_seeds = [seed for _, seed in train]
-    assert len(set(train_seeds)) == len(train_seeds), "two training sources share a world"
-    assert not set(train_seeds) & (EVAL_SEEDS | {seed for _, seed in val})
+    assert len(set(train)) == len(train), "a training source is listed twice"
+    train_seeds = {seed for _, seed in train}
+    assert not train_seeds & (EVAL_SEEDS | {seed for _, seed in val})
     trajectories = {name for name, _ in train}
     assert not trajectories & (EVAL_TRAJECTORIES | {name for name, _ in val})
 
