@@ -12,7 +12,7 @@ from c2f_jax import metrics
 from c2f_jax.config import get_config
 from c2f_jax.training import steps
 from c2f_jax.training.cache import load_scan_set
-from c2f_jax.training.evaluate import turned_grids
+from c2f_jax.training.evaluate import encode_set, turned_grids
 from c2f_jax.training.head import FeaturePairs
 from c2f_jax.training.losses import listwise_softmax
 from c2f_jax.training.ranking import (
@@ -273,3 +273,14 @@ def test_choice_recall_counts_the_highest_tau(ranked):
         tau = np.max([np.asarray(net.verify(params, v, cands)[0]) for v in data.views[r]], 0)
         hits.append(data.lists.positive[r][np.argmax(tau)])
     assert choice_recall(net, params, data, rows) == pytest.approx(np.mean(hits))
+
+
+def test_encoding_a_set_shows_its_progress_and_is_batch_independent(scans, capsys):
+    net, params = tiny_net(), tiny_params()
+    subset = scans.subset(np.arange(40))
+    feats, masks = encode_set(net, params, subset, batch=16, turn=1)
+    assert "encoding 40 scans (turn 1)" in capsys.readouterr().err
+    one_batch, one_masks = encode_set(net, params, subset, batch=40, turn=1)
+    assert capsys.readouterr().err == ""
+    np.testing.assert_allclose(feats, one_batch, atol=1e-5)
+    np.testing.assert_array_equal(masks, one_masks)

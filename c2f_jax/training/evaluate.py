@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from tqdm import tqdm
 
 from c2f_jax import metrics
 from c2f_jax.model import Network
@@ -73,9 +74,21 @@ def encode_set(
     """Features ``[N, h, w, C]``, masks ``[N, h, w]`` of a :class:`ScanSet`, each scan seen from
     its sensor moved ``shift`` whole cells along x (:func:`~c2f_jax.voxelize.shift_grid`), then
     turned by ``turn`` quarter turns (as :meth:`~c2f_jax.model.Network.apply_encode_turns` does),
-    then by ``yaw`` degrees (:func:`turned_grids`)."""
+    then by ``yaw`` degrees (:func:`turned_grids`). A progress bar when there is more than
+    one batch."""
     feats, masks = [], []
-    for start in range(0, len(scans), batch):
+    view = ", ".join(
+        f"{name} {value}"
+        for name, value in (("turn", turn), ("shift", shift), ("yaw", yaw))
+        if value
+    )
+    for start in tqdm(
+        range(0, len(scans), batch),
+        desc=f"encoding {len(scans)} scans" + (f" ({view})" if view else ""),
+        unit="batch",
+        leave=False,
+        disable=len(scans) <= batch,
+    ):
         bev = scans.bev(np.arange(start, min(start + batch, len(scans))))
         bev = np.rot90(shift_grid(bev, shift) if shift else bev, turn, (1, 2))
         if yaw:
