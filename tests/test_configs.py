@@ -8,10 +8,14 @@ import pytest
 from c2f_jax.sim.trajectories import REVISIT_SUFFIX
 from c2f_jax.training.cache import parse_sources
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+import recall_split  # noqa: E402
+import run_all  # noqa: E402
+
 from configs import default, paper, small  # noqa: E402
 
-EVAL_TRAJECTORIES = {"00", "02", "05", "06", "07", "08"}  # bench/run_all.py's split
+EVAL_TRAJECTORIES = set(run_all.SEQUENCES) | set(recall_split.SEQUENCES)
 EVAL_SEEDS = {0, 1}  # the evaluation worlds and the held-out ones (bench --seed 1)
 
 
