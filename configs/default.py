@@ -156,4 +156,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage3.ckpt_every = 200
     c.stage3.keep = 2
     c.stage3.time_budget_min = 0.0
+    # stage 3 uses every n-th cached training scan: each one's features and one turned view stay
+    # in memory (float32, 2 x 256 KiB a scan for `small`), and the listed queries' views
+    c.stage3.scan_stride = 1
     return c

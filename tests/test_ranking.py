@@ -20,6 +20,7 @@ from c2f_jax.training.ranking import (
     candidate_lists,
     choice_recall,
     choose_subset,
+    listed_views,
     probe_descriptors,
     query_views,
     revisit_queries,
@@ -177,6 +178,31 @@ def test_ranking_views_are_the_selections_views(scans, ranked):
     not_a_query = np.setdiff1d(np.arange(len(scans)), views.queries)[:1]
     with pytest.raises(KeyError, match="no encoded query views"):
         views.rows(not_a_query)
+
+
+def test_listed_views_keep_only_the_listed_queries(scans, ranked):
+    """Encoded a few queries at a time, the lists are those of all the views at once and the
+    views kept are exactly the listed queries' ones: with a descriptor that knows the places,
+    the lists that teach nothing (all candidates right) and their views are dropped."""
+    net, params, desc, data = ranked
+    every = views_of(net, params, scans, data, (1,))
+    probes = (every.queries, probe_descriptors(net, params, every, desc, 4))
+    penalty = view_penalties(4, 1, 0.05)
+    whole = candidate_lists(desc, scans, 6, probes=probes, turn_penalty=penalty)
+    lists, views = listed_views(
+        net, params, scans, data.feats, desc, 6, False, 4, (1,), (), 0.05, chunk=7
+    )
+    for got, want in zip(lists, whole):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(views.feats, every.feats[every.rows(lists.queries)])
+    knows = scans.positions[:, :2] + 0.01 * np.arange(len(scans))[:, None]
+    lists, views = listed_views(net, params, scans, data.feats, knows, 6, True, chunk=7)
+    for got, want in zip(lists, candidate_lists(knows, scans, 6, inject=True)):
+        np.testing.assert_array_equal(got, want)
+    assert 0 < len(lists.queries) < len(every.queries)
+    np.testing.assert_array_equal(views.queries, lists.queries)
+    np.testing.assert_array_equal(views.feats, every.feats[every.rows(lists.queries), :4])
+    assert RankingData(data.feats, lists, views).views is views.feats
 
 
 def test_injected_lists_hold_a_positive_and_a_negative(scans, ranked):

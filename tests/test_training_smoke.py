@@ -101,14 +101,16 @@ def test_stage2_with_turned_queries_validates_both_selections(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "select_turns, shifts, oblique", [(1, (), ()), (4, (-4.0, 4.0), (45.0, 315.0))]
+    "select_turns, shifts, oblique, stride",
+    [(1, (), (), 1), (4, (-4.0, 4.0), (45.0, 315.0), 2)],
 )
 def test_stage3_with_the_ranking_term_selects_by_choice_recall(
-    tmp_path, select_turns, shifts, oblique
+    tmp_path, capsys, select_turns, shifts, oblique, stride
 ):
     c = _tiny(tmp_path)
     c.stages = "3"
     c.data.train = "synthetic:3:120"
+    c.stage3.scan_stride = stride
     c.stage3.val_pairs = 8
     c.stage3.rank_weight = 1.0
     c.stage3.rank_select_turns = select_turns
@@ -117,6 +119,9 @@ def test_stage3_with_the_ranking_term_selects_by_choice_recall(
     c.stage3.rank_pool, c.stage3.rank_candidates, c.stage3.rank_val_queries = 4, 3, 5
     results = loop.train_and_evaluate(c, tmp_path / "run")
     assert results["stage3"]["best_step"] == 2
+    assert ("stage 3: 60 of 120 training scans (scan_stride 2)" in capsys.readouterr().out) == (
+        stride == 2
+    )
     rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
     val = [r for r in rows if r["stage"] == 3 and "val_choice_r1" in r]
     assert val and 0.0 <= val[-1]["val_choice_r1"] <= 1.0 and "val_auc" in val[-1]

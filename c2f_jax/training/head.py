@@ -33,16 +33,7 @@ from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
 from c2f_jax.training.evaluate import bev_descriptors, descriptors, encode_set
 from c2f_jax.training.metrics_log import MetricsLog
-from c2f_jax.training.ranking import (
-    RankingData,
-    candidate_lists,
-    choice_recall,
-    probe_descriptors,
-    query_views,
-    revisit_queries,
-    shift_cells,
-    view_penalties,
-)
+from c2f_jax.training.ranking import RankingData, choice_recall, listed_views, shift_cells
 from c2f_jax.training.supervision import overlap_ground_truth, planar_relative_pose, yaw_matrix
 
 
@@ -252,6 +243,12 @@ def run_stage3(
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
     fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[3], config.seed + 3)
     tic = time.time()
+    stride = max(1, c.get("scan_stride", 1))
+    if stride > 1:
+        print(
+            f"stage 3: {-(-len(train) // stride)} of {len(train)} training scans (scan_stride {stride})"
+        )
+        train = train.subset(np.arange(0, len(train), stride))
     # configs recorded before these keys existed resume without hard pairs
     hard = dict(
         hard_fraction=c.get("hard_fraction", 0.0),
@@ -328,21 +325,17 @@ def _ranking_data(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique
     ``stage3.rank_select_turns`` query views (1: the scan as it is), ``stage3.rank_turn_penalty``
     added for a turned one, the views moved by ``shifts`` cells (``stage3.rank_shifts``,
     :func:`shift_cells`) and those turned by ``oblique`` degrees (``stage3.rank_oblique``,
-    penalised as turned views). Each query's views are encoded once, for both."""
+    penalised as turned views). Each query's views are encoded once, for both, and kept only
+    for the queries that make a list (:func:`~c2f_jax.training.ranking.listed_views`)."""
     desc = pairs.descriptors(net, params)
-    turns, probes, penalty = c.get("rank_select_turns", 1), None, c.get("rank_turn_penalty", 0.0)
-    probing = turns > 1 or bool(shifts) or bool(oblique)
-    if probing and net.config.descriptor.turns > 1:
+    turns, penalty = c.get("rank_select_turns", 1), c.get("rank_turn_penalty", 0.0)
+    if (turns > 1 or shifts or oblique) and net.config.descriptor.turns > 1:
         raise ValueError(
             f"stage3.rank_select_turns={turns}, rank_shifts={tuple(c.rank_shifts)}, "
             f"rank_oblique={oblique} need a descriptor that pools no turns "
             f"(descriptor.turns={net.config.descriptor.turns}); use 1, () and ()"
         )
-    views = query_views(net, params, scans, pairs.feats, revisit_queries(scans), shifts, oblique)
-    if probing:
-        probes = (views.queries, probe_descriptors(net, params, views, desc, turns))
-        penalty = view_penalties(turns, len(shifts), penalty, len(oblique))
-    lists = candidate_lists(
-        desc, scans, c.rank_pool, inject=inject, probes=probes, turn_penalty=penalty
+    lists, views = listed_views(
+        net, params, scans, pairs.feats, desc, c.rank_pool, inject, turns, shifts, oblique, penalty
     )
     return RankingData(pairs.feats, lists, views)

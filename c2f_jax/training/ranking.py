@@ -107,12 +107,60 @@ def query_views(
     """:class:`QueryViews` of ``queries``: view 0 from ``feats [N, h, w, C]`` (the scans as they
     are), the others encoded from the cached grids quarter-turned, moved by ``shifts`` cells
     (:func:`shift_cells`) and turned by ``oblique`` degrees."""
-    views = [feats[queries].astype(np.float16)]
+    queries = np.asarray(queries)
+    moves = query_moves(TURNS, shifts, oblique)
+    views = np.empty((len(queries), 1 + len(moves), *feats.shape[1:]), np.float16)
+    views[:, 0] = feats[queries]
     subset = scans.subset(queries)
-    for move in query_moves(TURNS, shifts, oblique):
-        f, _ = encode_set(net, params, subset, **move)
-        views.append(f.astype(np.float16))
-    return QueryViews(np.asarray(queries), np.stack(views, axis=1))
+    for v, move in enumerate(moves, start=1):
+        views[:, v] = encode_set(net, params, subset, **move)[0]
+    return QueryViews(queries, views)
+
+
+def listed_views(
+    net: Network,
+    params,
+    scans: ScanSet,
+    feats: np.ndarray,
+    desc: np.ndarray,
+    k: int,
+    inject: bool,
+    turns: int = 1,
+    shifts: tuple[int, ...] = (),
+    oblique=(),
+    turn_penalty: float = 0.0,
+    chunk: int = 512,
+) -> tuple[CandidateLists, QueryViews]:
+    """The :func:`candidate_lists` of every revisit query of ``scans`` and the
+    :class:`QueryViews` of the listed queries alone (``views.queries == lists.queries``).
+
+    With ``turns > 1``, ``shifts`` or ``oblique``, a query selects by the nearest of its views
+    (:func:`probe_descriptors`, :func:`view_penalties` with ``turn_penalty``). Queries are
+    encoded ``chunk`` at a time and the views of those that make no list dropped, so memory
+    holds the listed queries' views, not every revisit query's."""
+    probing = turns > 1 or bool(shifts) or bool(oblique)
+    penalty = view_penalties(turns, len(shifts), turn_penalty, len(oblique)) if probing else 0.0
+    queries = revisit_queries(scans)
+    parts, kept = [], []
+    for start in range(0, len(queries), chunk):
+        views = query_views(
+            net, params, scans, feats, queries[start : start + chunk], shifts, oblique
+        )
+        probes = (
+            (views.queries, probe_descriptors(net, params, views, desc, turns)) if probing else None
+        )
+        part = candidate_lists(
+            desc, scans, k, inject=inject, probes=probes, turn_penalty=penalty, among=views.queries
+        )
+        parts.append(part)
+        kept.append(views.feats[views.rows(part.queries)])
+    lists = CandidateLists(*(np.concatenate(field) for field in zip(*parts)))
+    if not len(lists.queries):
+        raise ValueError(
+            f"no revisit query with a {k}-candidate list in {len(scans)} scans of "
+            f"{', '.join(scans.names)}; ranking needs sources that revisit places"
+        )
+    return lists, QueryViews(lists.queries, np.concatenate(kept))
 
 
 def probe_descriptors(
@@ -136,6 +184,7 @@ def candidate_lists(
     inject: bool = False,
     probes: tuple[np.ndarray, np.ndarray] | None = None,
     turn_penalty=0.0,
+    among: np.ndarray | None = None,
 ) -> CandidateLists:
     """The candidate lists of every revisit query of ``scans`` (descriptors ``desc [N, D]``).
 
@@ -145,12 +194,16 @@ def candidate_lists(
     ``probes = (queries [Q], views [Q, S, D])`` (:func:`probe_descriptors`): those queries
     select by the nearest of their views, ``turn_penalty`` (a scalar for views 1.., or ``[S]``,
     :func:`view_penalties`) added, as the pipeline's ``select_turns`` and ``shifts`` do.
+    ``among`` (scan indices): only those queries, and no error when none makes a list.
     """
     probe_of = {} if probes is None else dict(zip(probes[0].tolist(), probes[1]))
+    wanted = None if among is None else set(np.asarray(among).tolist())
     queries, cands, pos, injected = [], [], [], []
     for idx, ex, revisits in sequence_revisits(scans, exclude_frames, radius):
         xy = scans.positions[idx]
         for q in revisits:
+            if wanted is not None and int(idx[q]) not in wanted:
+                continue
             near = np.linalg.norm(xy[: q - ex] - xy[q], axis=1)
             views = probe_of.get(int(idx[q]), desc[idx[q]][None])
             dist = nearest_view_distance(views, desc[idx[: q - ex]], turn_penalty)
@@ -168,13 +221,16 @@ def candidate_lists(
             cands.append(idx[top])
             pos.append(ok)
             injected.append(added)
-    if not queries:
+    if not queries and among is None:
         raise ValueError(
             f"no revisit query with a {k}-candidate list in {len(scans)} scans of "
             f"{', '.join(scans.names)}; ranking needs sources that revisit places"
         )
     return CandidateLists(
-        np.array(queries), np.stack(cands), np.stack(pos), np.array(injected, bool)
+        np.array(queries, np.int64),
+        np.array(cands, np.int64).reshape(len(queries), k),
+        np.array(pos, bool).reshape(len(queries), k),
+        np.array(injected, bool),
     )
 
 
@@ -199,7 +255,9 @@ class RankingData:
 
     def __init__(self, feats: np.ndarray, lists: CandidateLists, views: QueryViews):
         self.feats, self.lists = feats, lists
-        self.views = views.feats[views.rows(lists.queries)]
+        rows = views.rows(lists.queries)
+        same = np.array_equal(rows, np.arange(len(views.queries)))
+        self.views = views.feats if same else views.feats[rows]
 
     def __len__(self) -> int:
         return len(self.lists.queries)
