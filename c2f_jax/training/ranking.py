@@ -12,7 +12,8 @@ query is its own sequence up to ``exclude_frames`` source frames earlier; with
 ``stage3.rank_select_turns``, ``stage3.rank_shifts`` and ``stage3.rank_oblique`` they are
 selected and verified as ``RecognizerConfig.select_turns``, ``shifts`` and ``oblique`` (with
 ``select_oblique``) select and verify; each query's views are encoded once
-(:func:`query_views`), for both.
+(:func:`query_views`), for both, and kept only for the queries that make a list
+(:func:`listed_views`).
 """
 
 from __future__ import annotations
