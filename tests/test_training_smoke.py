@@ -125,6 +125,13 @@ def test_stage3_with_the_ranking_term_selects_by_choice_recall(
     rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
     val = [r for r in rows if r["stage"] == 3 and "val_choice_r1" in r]
     assert val and 0.0 <= val[-1]["val_choice_r1"] <= 1.0 and "val_auc" in val[-1]
+    if stride == 1:  # bench/choice_recall.py scores the export on the lists the run validated on
+        sys.path.insert(0, str(ROOT / "bench"))
+        import choice_recall
+
+        scored = choice_recall.choice_recalls(tmp_path / "run", [c.export_dir])[c.export_dir]
+        assert scored["subset"] == val[-1]["val_choice_r1"] and scored["lists"] >= 5
+        assert 0.0 <= scored["all"] <= 1.0
     from matplotlib.image import imread
 
     # loss, AUC and choice recall: three 4-inch panels at 90 dpi

@@ -1,0 +1,62 @@
+"""The overlap head's choice among the candidates, for several weights on the same lists.
+
+Stage 3 selects its export by ``choice_r1`` on ``stage3.rank_val_queries`` validation lists;
+this bench scores any weights (the shipped ones, a run's export) on a training run's
+validation lists, built as ``run_stage3`` builds them (``stage3.rank_*`` of the run's recorded
+config), on that subset and on every list: the coarse-to-fine Recall@1 of those queries, with
+the default ``verify_turns``, in one process.
+
+    python bench/choice_recall.py .cache/runs/s17_head small .cache/runs/s17_head/export
+
+The lists follow each weights' own descriptor; with the same descriptor they are the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from c2f_jax.model import Network
+from c2f_jax.training import checkpointing as ckpt_lib
+from c2f_jax.training import head, loop
+from c2f_jax.training.data import step_rng
+from c2f_jax.training.ranking import choice_recall, shift_cells
+
+
+def choice_recalls(workdir: str | Path, weights: list[str]) -> dict[str, dict]:
+    """Per weights (``load_pretrained`` names or folders): ``{"lists", "subset", "all"}``,
+    the validation lists' count and the choice recall on the run's subset and on all."""
+    config = loop.load_recorded_config(workdir)
+    c = config.stage3
+    out = {}
+    _, val = loop._load_sets(config, ckpt_lib.load_pretrained(weights[0])[0])
+    for name in weights:
+        model, params = ckpt_lib.load_pretrained(name)
+        net = Network(model)
+        pairs = head.FeaturePairs(net, params, val, seed=config.seed + 1)
+        oblique = tuple(float(a) for a in c.get("rank_oblique", ()))
+        shifts = shift_cells(net, c.get("rank_shifts", ()))
+        rank = head._ranking_data(net, params, val, pairs, c, shifts, oblique, inject=False)
+        rows = step_rng(config.seed, 108, 0).permutation(len(rank))[: c.rank_val_queries]
+        out[name] = {
+            "lists": len(rank),
+            "subset": choice_recall(net, params, rank, rows),
+            "all": choice_recall(net, params, rank, range(len(rank))),
+        }
+    return out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("workdir", help="a training run's workdir (its config.json)")
+    parser.add_argument("weights", nargs="+", help="load_pretrained names or export folders")
+    args = parser.parse_args(argv)
+    for name, r in choice_recalls(args.workdir, args.weights).items():
+        print(
+            f"{name}: {r['lists']} lists, choice recall {r['subset']:.4f} on the run's "
+            f"subset, {r['all']:.4f} on all"
+        )
+
+
+if __name__ == "__main__":
+    main()
