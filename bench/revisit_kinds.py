@@ -11,7 +11,9 @@ verified ranking's first is).
     python bench/revisit_kinds.py results/latest
 
 Then the verification misses: queries whose candidates hold the right place but whose first
-ranked is not, by how far the place CF picked lies from the query.
+ranked is not, by how far the place CF picked lies from the query. ``--list-misses`` also
+lists the candidate misses (no right place among the candidates), each with its nearest
+database scan: how many scans back, how far, how turned.
 
 Reads each run folder's ``config.json`` and ``rankings.npz`` (``evaluate.py`` writes both) and
 the sequence's poses (for ``sim``, from the render cache).
@@ -73,6 +75,43 @@ def verification_misses(positions: np.ndarray, rankings: dict, radius: float, k:
     return np.linalg.norm(positions[first[missed]] - positions[queries[missed]], axis=1)
 
 
+def candidate_misses(
+    positions: np.ndarray, rankings: dict, exclude: int, radius: float, k: int
+) -> list[dict]:
+    """The revisit queries none of whose ``k`` candidates is right, each with its nearest
+    database scan: ``{"query", "nearest", "back" (scans between them), "metres", "turn"
+    (degrees between the directions of travel), "positives" (database scans within
+    ``radius``)}``."""
+    distance, turn = metrics.revisit_geometry(positions, exclude, radius)
+    queries = np.asarray(rankings["queries"])
+    right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
+    out = []
+    for row, q in enumerate(queries):
+        if not np.isfinite(distance[q]) or right[row, :k].any():
+            continue
+        d = np.linalg.norm(positions[: q - exclude] - positions[q], axis=1)
+        j = int(np.argmin(d))
+        out.append(
+            dict(
+                query=int(q),
+                nearest=j,
+                back=int(q - j),
+                metres=float(d[j]),
+                turn=float(turn[q]),
+                positives=int(np.sum(d < radius)),
+            )
+        )
+    return out
+
+
+def format_candidate_misses(name: str, misses: list[dict]) -> list[str]:
+    return [
+        f"{name} query {m['query']}: nearest database scan {m['nearest']} ({m['back']} scans "
+        f"back), {m['metres']:.1f} m, turned {m['turn']:.0f} deg, {m['positives']} positives"
+        for m in misses
+    ]
+
+
 def format_misses(distances: np.ndarray) -> str:
     edges = (*MISS_BANDS, np.inf)
     bands = [
@@ -122,10 +161,15 @@ def main() -> None:
     )
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (evaluate.py, mode cf)")
     parser.add_argument("--far", type=float, default=6.0, help="metres: near / far revisits")
+    parser.add_argument(
+        "--list-misses",
+        action="store_true",
+        help="also list each query none of whose candidates is right, with its nearest scan",
+    )
     args = parser.parse_args()
     lines = ["| run | revisit | queries | AD | top-K | CF |", "|---|---|---|---|---|---|"]
     pooled: dict[str, dict[str, list[bool]]] = {}
-    misses = []
+    misses, listed = [], []
     for folder in args.runs:
         positions, saved = run_positions(folder)
         with np.load(folder / "rankings.npz") as f:
@@ -135,6 +179,11 @@ def main() -> None:
         )
         lines += format_rows(folder.name, hits)
         misses.append(verification_misses(positions, rankings, saved["radius"], saved["k"]))
+        if args.list_misses:
+            found = candidate_misses(
+                positions, rankings, saved["exclude"], saved["radius"], saved["k"]
+            )
+            listed += format_candidate_misses(folder.name, found)
         for label, h in hits.items():
             for method, v in h.items():
                 pooled.setdefault(label, {}).setdefault(method, []).extend(v)
@@ -142,6 +191,9 @@ def main() -> None:
         lines += format_rows("all runs", pooled)
     print("\n".join(lines))
     print(format_misses(np.concatenate(misses)))
+    if args.list_misses:
+        print(f"candidate misses (no right place among the candidates): {len(listed)}")
+        print("\n".join(listed))
 
 
 if __name__ == "__main__":

@@ -89,3 +89,22 @@ def test_verification_misses_measure_how_far_the_wrong_pick_is():
         == 0
     )
     assert "10-20 m" in revisit_kinds.format_misses(misses)
+
+
+def test_candidate_misses_name_the_nearest_database_scan():
+    pos, spans = drive()
+    queries = np.arange(len(pos))
+    wrong = np.zeros_like(queries)  # scan 0 at (0, 0): right only near the origin
+    rankings = {"queries": queries, "candidates": wrong[:, None], "ranking": wrong[:, None]}
+    misses = revisit_kinds.candidate_misses(pos, rankings, exclude=20, radius=10.0, k=1)
+    distance, _ = metrics.revisit_geometry(pos, exclude=20, radius=10.0)
+    near_origin = np.linalg.norm(pos, axis=1) < 10.0
+    assert [m["query"] for m in misses] == list(
+        np.flatnonzero(np.isfinite(distance) & ~near_origin)
+    )
+    reverse = next(m for m in misses if m["query"] == spans["reverse"].start + 50)
+    assert reverse["nearest"] == 49 and reverse["back"] == 100 + 50 - 49
+    assert reverse["metres"] == 3.0 and abs(reverse["turn"] - 180.0) < 1e-6
+    assert reverse["positives"] == 19  # first-leg scans 40-58 lie within 10 m of (49, 3)
+    rows = revisit_kinds.format_candidate_misses("toy", misses)
+    assert len(rows) == len(misses) and "101 scans back" in rows[misses.index(reverse)]
