@@ -157,10 +157,7 @@ def listed_views(
         kept.append(views.feats[views.rows(part.queries)])
     lists = CandidateLists(*(np.concatenate(field) for field in zip(*parts)))
     if not len(lists.queries):
-        raise ValueError(
-            f"no revisit query with a {k}-candidate list in {len(scans)} scans of "
-            f"{', '.join(scans.names)}; ranking needs sources that revisit places"
-        )
+        raise _no_lists(scans, k)
     return lists, QueryViews(lists.queries, np.concatenate(kept))
 
 
@@ -223,15 +220,19 @@ def candidate_lists(
             pos.append(ok)
             injected.append(added)
     if not queries and among is None:
-        raise ValueError(
-            f"no revisit query with a {k}-candidate list in {len(scans)} scans of "
-            f"{', '.join(scans.names)}; ranking needs sources that revisit places"
-        )
+        raise _no_lists(scans, k)
     return CandidateLists(
         np.array(queries, np.int64),
         np.array(cands, np.int64).reshape(len(queries), k),
         np.array(pos, bool).reshape(len(queries), k),
         np.array(injected, bool),
+    )
+
+
+def _no_lists(scans: ScanSet, k: int) -> ValueError:
+    return ValueError(
+        f"no revisit query with a {k}-candidate list in {len(scans)} scans of "
+        f"{', '.join(scans.names)}; ranking needs sources that revisit places"
     )
 
 
