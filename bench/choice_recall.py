@@ -19,25 +19,20 @@ from pathlib import Path
 from c2f_jax.model import Network
 from c2f_jax.training import checkpointing as ckpt_lib
 from c2f_jax.training import head, loop
-from c2f_jax.training.data import step_rng
-from c2f_jax.training.ranking import choice_recall, shift_cells
+from c2f_jax.training.ranking import choice_recall
 
 
 def choice_recalls(workdir: str | Path, weights: list[str]) -> dict[str, dict]:
     """Per weights (``load_pretrained`` names or folders): ``{"lists", "subset", "all"}``,
     the validation lists' count and the choice recall on the run's subset and on all."""
     config = loop.load_recorded_config(workdir)
-    c = config.stage3
+    loaded = {name: ckpt_lib.load_pretrained(name) for name in weights}
+    _, val = loop._load_sets(config, loaded[weights[0]][0])
     out = {}
-    _, val = loop._load_sets(config, ckpt_lib.load_pretrained(weights[0])[0])
-    for name in weights:
-        model, params = ckpt_lib.load_pretrained(name)
+    for name, (model, params) in loaded.items():
         net = Network(model)
         pairs = head.FeaturePairs(net, params, val, seed=config.seed + 1)
-        oblique = tuple(float(a) for a in c.get("rank_oblique", ()))
-        shifts = shift_cells(net, c.get("rank_shifts", ()))
-        rank = head._ranking_data(net, params, val, pairs, c, shifts, oblique, inject=False)
-        rows = step_rng(config.seed, 108, 0).permutation(len(rank))[: c.rank_val_queries]
+        rank, rows = head.validation_ranking(config, net, params, val, pairs)
         out[name] = {
             "lists": len(rank),
             "subset": choice_recall(net, params, rank, rows),

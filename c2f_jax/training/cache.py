@@ -152,6 +152,10 @@ class ScanSet:
             self.names,
         )
 
+    def every(self, step: int) -> ScanSet:
+        """Every ``step``-th scan (all of them for ``step <= 1``)."""
+        return self.subset(np.arange(0, len(self), max(1, step)))
+
     def bev(self, index) -> np.ndarray:
         """Occupancy ``[..., X, Y, Z]`` uint8 of scan(s) ``index``."""
         bits = self.bits[index]

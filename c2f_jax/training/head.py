@@ -243,12 +243,11 @@ def run_stage3(
     tx = steps.make_optimizer(c.lr, c.steps, c.warmup, c.weight_decay, c.clip)
     fresh = steps.init_state(params, tx, steps.STAGE_TRAINABLE[3], config.seed + 3)
     tic = time.time()
-    stride = max(1, c.get("scan_stride", 1))
+    stride = c.get("scan_stride", 1)
     if stride > 1:
-        print(
-            f"stage 3: {-(-len(train) // stride)} of {len(train)} training scans (scan_stride {stride})"
-        )
-        train = train.subset(np.arange(0, len(train), stride))
+        kept = train.every(stride)
+        print(f"stage 3: {len(kept)} of {len(train)} training scans (scan_stride {stride})")
+        train = kept
     # configs recorded before these keys existed resume without hard pairs
     hard = dict(
         hard_fraction=c.get("hard_fraction", 0.0),
@@ -297,12 +296,9 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     on ``stage3.rank_val_queries`` validation queries, the selection metric)."""
     c = config.stage3
     (scans, pairs), (val_scans, val_pairs) = train, val
-    shifts = shift_cells(net, c.get("rank_shifts", ()))
-    oblique = tuple(float(a) for a in c.get("rank_oblique", ()))
-    rank = _ranking_data(net, params, scans, pairs, c, shifts, oblique, inject=True)
-    val_rank = _ranking_data(net, params, val_scans, val_pairs, c, shifts, oblique, inject=False)
+    rank = _ranking_data(net, params, scans, pairs, c, inject=True)
+    val_rank, rows = validation_ranking(config, net, params, val_scans, val_pairs)
     lists = rank.lists
-    rows = step_rng(config.seed, 108, 0).permutation(len(val_rank))[: c.rank_val_queries]
     print(
         f"stage 3 ranking: {len(rank)} training lists ({int(lists.injected.sum())} with the "
         f"nearest scan put in), {len(rows)} of {len(val_rank)} validation queries"
@@ -320,13 +316,23 @@ def _with_ranking(config, net, params, train, val, next_batch, validate):
     return ranked_batch, ranked_validate
 
 
-def _ranking_data(net, params, scans, pairs, c, shifts: tuple[int, ...], oblique, inject: bool):
+def validation_ranking(config, net, params, val: ScanSet, val_pairs: FeaturePairs):
+    """``(RankingData, rows)``: the validation lists of stage 3's listwise term (every revisit
+    query, none put in) and the ``stage3.rank_val_queries`` of them its ``choice_r1`` scores."""
+    data = _ranking_data(net, params, val, val_pairs, config.stage3, inject=False)
+    rows = step_rng(config.seed, 108, 0).permutation(len(data))[: config.stage3.rank_val_queries]
+    return data, rows
+
+
+def _ranking_data(net, params, scans, pairs, c, inject: bool):
     """:class:`RankingData` on candidate lists selected as the pipeline selects them:
     ``stage3.rank_select_turns`` query views (1: the scan as it is), ``stage3.rank_turn_penalty``
-    added for a turned one, the views moved by ``shifts`` cells (``stage3.rank_shifts``,
-    :func:`shift_cells`) and those turned by ``oblique`` degrees (``stage3.rank_oblique``,
-    penalised as turned views). Each query's views are encoded once, for both, and kept only
-    for the queries that make a list (:func:`~c2f_jax.training.ranking.listed_views`)."""
+    added for a turned one, the views moved by ``stage3.rank_shifts`` metres (whole cells,
+    :func:`shift_cells`) and those turned by ``stage3.rank_oblique`` degrees (penalised as
+    turned views). Each query's views are encoded once, for both, and kept only for the
+    queries that make a list (:func:`~c2f_jax.training.ranking.listed_views`)."""
+    shifts = shift_cells(net, c.get("rank_shifts", ()))
+    oblique = tuple(float(a) for a in c.get("rank_oblique", ()))
     desc = pairs.descriptors(net, params)
     turns, penalty = c.get("rank_select_turns", 1), c.get("rank_turn_penalty", 0.0)
     if (turns > 1 or shifts or oblique) and net.config.descriptor.turns > 1:

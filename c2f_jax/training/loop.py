@@ -444,7 +444,7 @@ def run_stage2(
     folder = workdir / "stage2"
     folder.mkdir(parents=True, exist_ok=True)
     tic = time.time()
-    train = train.subset(np.arange(0, len(train), max(1, c.scan_stride)))
+    train = train.every(c.scan_stride)
     if end_to_end:
         data = _BevTriplets(net, train, val, model.voxel, _augment(config), config.seed)
     else:
