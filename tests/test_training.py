@@ -266,6 +266,18 @@ def test_hard_negative_mining_picks_close_descriptors(scans):
     assert set(negs) <= closest
 
 
+@pytest.mark.parametrize("mine_pool", [1, 3, 10_000])
+def test_mining_pool_is_the_nearest_candidates_nearest_first(scans, mine_pool):
+    sampler = TripletSampler(scans, mine_pool=mine_pool)
+    desc = np.random.default_rng(mine_pool).normal(size=(len(scans), 8)).astype(np.float32)
+    sampler.set_descriptors(desc)
+    for q in (0, len(scans) // 2):
+        candidates = np.flatnonzero(sampler._is_negative(q))
+        d = np.sum((desc[candidates] - desc[q]) ** 2, axis=1)
+        expected = candidates[np.argsort(d, kind="stable")[:mine_pool]]
+        np.testing.assert_array_equal(sampler._mining_pool(q, candidates), expected)
+
+
 def test_pretrained_export_round_trip(tmp_path):
     net = Network(TINY)
     params = net.init(jax.random.key(1))

@@ -6,8 +6,11 @@ batches the uninterrupted run would have.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from c2f_jax.config import VoxelConfig
@@ -18,6 +21,16 @@ from c2f_jax.training.supervision import (
     planar_relative_pose,
     yaw_matrix,
 )
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def _nearest_masked(
+    desc: jax.Array, sq_norms: jax.Array, i: int, mask: jax.Array, k: int
+) -> jax.Array:
+    """Indices ``[k]`` of the rows of ``desc`` ``[N, D]`` where ``mask`` ``[N]`` holds, nearest
+    row ``i`` first (squared Euclidean distance); masked-out rows come last."""
+    d = jnp.where(mask, sq_norms - 2.0 * (desc @ desc[i]), jnp.inf)
+    return jax.lax.top_k(-d, k)[1]
 
 
 def step_rng(seed: int, stage: int, step: int) -> np.random.Generator:
@@ -169,10 +182,26 @@ class TripletSampler:
         if len(self.queries) == 0:
             raise ValueError(f"no scan has a positive within {pos_radius} m; cannot form triplets")
         self.descriptors: np.ndarray | None = None
+        self._on_device: tuple[jax.Array, jax.Array] | None = None
 
     def set_descriptors(self, descriptors: np.ndarray | None) -> None:
         """Descriptor cache ``[N, D]`` for hard-negative mining (None: uniform negatives only)."""
         self.descriptors = None if descriptors is None else np.asarray(descriptors, np.float32)
+        self._on_device = None
+        if self.descriptors is not None:
+            desc = jnp.asarray(self.descriptors)
+            self._on_device = (desc, jnp.sum(desc**2, axis=1))
+
+    def _mining_pool(self, i: int, candidates: np.ndarray) -> np.ndarray:
+        """The ``mine_pool`` of ``candidates`` nearest scan ``i`` in descriptor space, nearest
+        first (on the device, where the step runs: a numpy product here would fight the
+        step's threads for the two cores)."""
+        assert self._on_device is not None
+        mask = np.zeros(len(self.descriptors), bool)
+        mask[candidates] = True
+        k = min(self.mine_pool, len(self.descriptors))
+        nearest = _nearest_masked(*self._on_device, i, jnp.asarray(mask), k)
+        return np.asarray(nearest)[: min(k, len(candidates))]
 
     def _is_negative(self, i: int) -> np.ndarray:
         far = (
@@ -187,8 +216,7 @@ class TripletSampler:
         hard = 0 if self.descriptors is None else int(round(self.hard_fraction * self.num_neg))
         chosen = []
         if hard:
-            d = np.sum((self.descriptors[candidates] - self.descriptors[i]) ** 2, axis=1)
-            pool = candidates[np.argsort(d)[: self.mine_pool]]
+            pool = self._mining_pool(i, candidates)
             chosen.append(rng.choice(pool, size=hard, replace=len(pool) < hard))
         rest = self.num_neg - hard
         chosen.append(rng.choice(candidates, size=rest, replace=len(candidates) < rest))
@@ -229,8 +257,7 @@ class PlaceSampler(TripletSampler):
         while len(places) < batch_size:
             if places and self.descriptors is not None and len(places) % 2:
                 candidates = np.flatnonzero(self._is_negative(places[-1]))
-                d = np.sum((self.descriptors[candidates] - self.descriptors[places[-1]]) ** 2, 1)
-                pool = candidates[np.argsort(d)[: self.mine_pool]]
+                pool = self._mining_pool(places[-1], candidates)
                 pool = pool[np.isin(pool, self.queries)]
                 if len(pool):
                     places.append(int(rng.choice(pool)))
