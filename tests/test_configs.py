@@ -51,3 +51,13 @@ def test_world_sources_drive_the_four_kitti_training_trajectories_in_consecutive
         ("04", 42),
         ("09", 43),
     ]
+
+
+def test_eighteenth_session_worlds_are_new_and_disjoint_from_evaluation_and_validation():
+    config = small.get_config()
+    shipped = _sim_sources(config.data.train)
+    more = _sim_sources(default.EIGHTEENTH_WORLD_SOURCES)
+    assert not {seed for _, seed in more} & {seed for _, seed in shipped}
+    val_seeds = {seed for _, seed in _sim_sources(config.data.val)}
+    assert not {seed for _, seed in more} & (EVAL_SEEDS | val_seeds)
+    assert not {name for name, _ in more} & EVAL_TRAJECTORIES
