@@ -37,7 +37,7 @@ MORE_WORLD_SOURCES = world_sources(range(1009, 1017), 1030)
 # twelve more grids and the drives in four more worlds, sixteenth session
 SIXTEENTH_WORLD_SOURCES = world_sources(range(1017, 1029), 1040)
 # sixteen more grids and the drives in four more worlds, eighteenth session: a descriptor trained
-# with them is measured in TRAINING.md, not shipped, so configs/small.py does not list them yet
+# with them is measured in TRAINING.md (``--config=configs/small.py:eighteenth``), not shipped
 EIGHTEENTH_WORLD_SOURCES = world_sources(range(1050, 1066), 1070)
 VAL_SOURCES = "sim:proc1900:1900,sim:10+revisit:1910"
 

@@ -12,8 +12,15 @@ c2f_jax/pretrained/small/TRAINING.md for the commands, wall times and curves.
 
 from configs import default
 
+# training sources measured but not (yet) shipped, added by name: --config=configs/small.py:<name>
+EXTRA_SOURCES = {"eighteenth": default.EIGHTEENTH_WORLD_SOURCES}
 
-def get_config():
+
+def get_config(extra: str = ""):
+    if extra and extra not in EXTRA_SOURCES:
+        raise ValueError(
+            f"configs/small.py: unknown extra sources {extra!r}; known: {sorted(EXTRA_SOURCES)}"
+        )
     c = default.get_config()
     c.model = "small"
     c.export_dir = "pretrained:small"
@@ -24,6 +31,7 @@ def get_config():
             default.MORE_PROCEDURAL_SOURCES,
             default.MORE_WORLD_SOURCES,
             default.SIXTEENTH_WORLD_SOURCES,
+            *([EXTRA_SOURCES[extra]] if extra else []),
         ]
     )
     c.data.val = "sim:proc1900:1900,sim:proc1901:1901,sim:10+revisit:1910"

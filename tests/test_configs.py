@@ -54,10 +54,18 @@ def test_world_sources_drive_the_four_kitti_training_trajectories_in_consecutive
 
 
 def test_eighteenth_session_worlds_are_new_and_disjoint_from_evaluation_and_validation():
-    config = small.get_config()
-    shipped = _sim_sources(config.data.train)
+    shipped = _sim_sources(small.get_config().data.train)
+    config = small.get_config("eighteenth")
+    both = _sim_sources(config.data.train)
     more = _sim_sources(default.EIGHTEENTH_WORLD_SOURCES)
+    assert both == shipped + more
+    assert len(set(both)) == len(both)
     assert not {seed for _, seed in more} & {seed for _, seed in shipped}
     val_seeds = {seed for _, seed in _sim_sources(config.data.val)}
     assert not {seed for _, seed in more} & (EVAL_SEEDS | val_seeds)
     assert not {name for name, _ in more} & EVAL_TRAJECTORIES
+
+
+def test_small_config_names_its_extra_sources_when_asked_for_an_unknown_one():
+    with pytest.raises(ValueError, match="configs/small.py.*'nineteenth'.*eighteenth"):
+        small.get_config("nineteenth")
