@@ -103,6 +103,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage2.revisit_gap = 50  # source frames: a positive farther in time is a true revisit
     c.stage2.hard_fraction = 0.5
     c.stage2.mine_pool = 50
+    # True: positives drawn among the farther half of the query's, in the mining cache's
+    # descriptor space (TripletSampler); False: uniform
+    c.stage2.hard_positives = False
     c.stage2.mine_every = 50
     c.stage2.mine_after = 50
     # True: train encoder + descriptor on augmented BEV grids (no feature cache)

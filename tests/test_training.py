@@ -266,6 +266,22 @@ def test_hard_negative_mining_picks_close_descriptors(scans):
     assert set(negs) <= closest
 
 
+def test_hard_positives_come_from_the_farther_half_in_descriptor_space(scans):
+    sampler = TripletSampler(scans, revisit_gap=10, revisit_query_fraction=1.0, hard_positives=True)
+    desc = np.random.default_rng(2).normal(size=(len(scans), 8)).astype(np.float32)
+    uniform = sampler.batch(4, 0, 32)
+    sampler.set_descriptors(desc)
+    batch = sampler.batch(4, 0, 32)
+    for row in batch:
+        q, revisit, other = row[0], row[1], row[2]
+        for p, pool in ((revisit, sampler.revisit[q]), (other, sampler.pos[q])):
+            d = np.sum((desc[pool] - desc[q]) ** 2, axis=1)
+            half = max(1, (len(pool) + 1) // 2)
+            assert p in set(pool[np.argsort(-d, kind="stable")[:half]])
+    assert not np.array_equal(uniform[:, 1:3], batch[:, 1:3])
+    np.testing.assert_array_equal(batch, sampler.batch(4, 0, 32))
+
+
 @pytest.mark.parametrize("mine_pool", [1, 3, 10_000])
 def test_mining_pool_is_the_nearest_candidates_nearest_first(scans, mine_pool):
     sampler = TripletSampler(scans, mine_pool=mine_pool)

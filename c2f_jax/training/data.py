@@ -151,7 +151,10 @@ class TripletSampler:
     (a positive more than ``revisit_gap`` frames away: another pass, lane or direction), one
     positive is always a revisit. Negatives are scans farther than ``neg_radius`` m or of other
     sequences; ``hard_fraction`` of them are the query's nearest negatives in descriptor space
-    among the ``mine_pool`` closest (from :meth:`set_descriptors`), the rest uniform.
+    among the ``mine_pool`` closest (from :meth:`set_descriptors`), the rest uniform. With
+    ``hard_positives`` and a descriptor cache, each positive is drawn among the farther half
+    (in descriptor space) of the query's positives of its kind (revisit or any), so the loss
+    sees the views the descriptor still tells apart from the query.
     """
 
     def __init__(
@@ -165,11 +168,13 @@ class TripletSampler:
         revisit_query_fraction: float = 0.5,
         hard_fraction: float = 0.5,
         mine_pool: int = 50,
+        hard_positives: bool = False,
     ):
         self.scans = scans
         self.num_pos, self.num_neg = positives, negatives
         self.neg_radius = neg_radius
         self.hard_fraction, self.mine_pool = hard_fraction, mine_pool
+        self.hard_positives = hard_positives
         self.revisit_query_fraction = revisit_query_fraction
         near = neighbours(scans, pos_radius)
         self.pos = [n[n != i] for i, n in enumerate(near)]
@@ -222,12 +227,22 @@ class TripletSampler:
         chosen.append(rng.choice(candidates, size=rest, replace=len(candidates) < rest))
         return np.concatenate(chosen)
 
+    def _farther_half(self, i: int, candidates: np.ndarray) -> np.ndarray:
+        """The farther half (at least one) of ``candidates`` from scan ``i`` in descriptor
+        space, or all of them without hard positives or a descriptor cache."""
+        if not self.hard_positives or self.descriptors is None:
+            return candidates
+        d = np.sum((self.descriptors[candidates] - self.descriptors[i]) ** 2, axis=1)
+        order = np.argsort(-d, kind="stable")
+        return candidates[order[: max(1, (len(candidates) + 1) // 2)]]
+
     def _positives(self, i: int, rng: np.random.Generator) -> np.ndarray:
         picks = []
         if len(self.revisit[i]):
-            picks.append(rng.choice(self.revisit[i], size=1))
+            picks.append(rng.choice(self._farther_half(i, self.revisit[i]), size=1))
         rest = self.num_pos - sum(len(p) for p in picks)
-        picks.append(rng.choice(self.pos[i], size=rest, replace=len(self.pos[i]) < rest))
+        pool = self._farther_half(i, self.pos[i])
+        picks.append(rng.choice(pool, size=rest, replace=len(pool) < rest))
         return np.concatenate(picks)[: self.num_pos]
 
     def batch(self, seed: int, step: int, batch_size: int) -> np.ndarray:

@@ -459,10 +459,12 @@ def run_stage2(
         revisit_gap=c.revisit_gap,
         hard_fraction=c.hard_fraction,
         mine_pool=c.mine_pool,
+        hard_positives=bool(c.get("hard_positives", False)),
     )
 
     def mine(step: int, state: dict) -> None:
-        if c.hard_fraction > 0 and step % c.mine_every == 0 and step >= c.mine_after:
+        mining = c.hard_fraction > 0 or c.get("hard_positives", False)
+        if mining and step % c.mine_every == 0 and step >= c.mine_after:
             sampler.set_descriptors(data.train_descriptors(state["params"]))
 
     def next_batch(step: int):
