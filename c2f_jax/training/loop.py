@@ -450,6 +450,8 @@ def run_stage2(
     else:
         data = _FeatureTriplets(net, params, train, val, folder, config)
     in_batch = bool(c.get("in_batch", False))
+    hard_positives = bool(c.get("hard_positives", False))
+    mining = c.hard_fraction > 0 or hard_positives
     sampler = (PlaceSampler if in_batch else TripletSampler)(
         train,
         c.pos_radius,
@@ -459,11 +461,10 @@ def run_stage2(
         revisit_gap=c.revisit_gap,
         hard_fraction=c.hard_fraction,
         mine_pool=c.mine_pool,
-        hard_positives=bool(c.get("hard_positives", False)),
+        hard_positives=hard_positives,
     )
 
     def mine(step: int, state: dict) -> None:
-        mining = c.hard_fraction > 0 or c.get("hard_positives", False)
         if mining and step % c.mine_every == 0 and step >= c.mine_after:
             sampler.set_descriptors(data.train_descriptors(state["params"]))
 
