@@ -1,0 +1,119 @@
+"""Weight averaging ("model soup") of exported checkpoints that share their other networks.
+
+Several descriptor heads trained on the same frozen encoder from the same start (stage 2 with
+``init_from``) can be averaged parameter by parameter into one head of the same size: no extra
+inference cost, unlike an ensemble. The networks not averaged are taken from the first
+checkpoint and must be identical in all of them, so a head is never averaged across encoders.
+
+    python -m c2f_jax.training.soup OUT DIR_1 DIR_2 [...] [--networks descriptor]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from c2f_jax.training.checkpointing import CONFIG_FILE, PARAMS_FILE, export_pretrained
+from c2f_jax.training.checkpointing import load_pretrained as load_checkpoint
+
+Params = dict[str, Any]
+
+
+def average_params(trees: Sequence[Any]) -> Any:
+    """Elementwise mean (float32) of pytrees of identical structure and shapes."""
+    if not trees:
+        raise ValueError("average_params: no parameter trees given")
+    structure = jax.tree.structure(trees[0])
+    for i, tree in enumerate(trees[1:], 1):
+        if jax.tree.structure(tree) != structure:
+            raise ValueError(f"average_params: tree {i} has another structure than tree 0")
+        for a, b in zip(jax.tree.leaves(trees[0]), jax.tree.leaves(tree), strict=True):
+            if a.shape != b.shape:
+                raise ValueError(f"average_params: tree {i} has a leaf {b.shape}, tree 0 {a.shape}")
+    return jax.tree.map(
+        lambda *xs: jnp.mean(jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), axis=0),
+        *trees,
+    )
+
+
+def soup(params: Sequence[Params], networks: Sequence[str] = ("descriptor",)) -> Params:
+    """``params[0]`` with each of ``networks`` replaced by its mean over all of ``params``.
+
+    Raises ``ValueError`` if a network is unknown or one not averaged differs between them.
+    """
+    first = params[0]
+    unknown = sorted(set(networks) - set(first))
+    if unknown:
+        raise ValueError(f"soup: unknown networks {unknown}; the checkpoints have {sorted(first)}")
+    for i, other in enumerate(params[1:], 1):
+        for name in sorted(set(first) - set(networks)):
+            same = jax.tree.structure(first[name]) == jax.tree.structure(other[name]) and all(
+                np.array_equal(np.asarray(a), np.asarray(b))
+                for a, b in zip(jax.tree.leaves(first[name]), jax.tree.leaves(other[name]))
+            )
+            if not same:
+                raise ValueError(
+                    f"soup: checkpoint {i} has another {name!r} than checkpoint 0; "
+                    f"averaging {list(networks)} is only meaningful on shared {name!r} weights"
+                )
+    return {**first, **{n: average_params([p[n] for p in params]) for n in networks}}
+
+
+def soup_checkpoints(
+    out: str | Path,
+    directories: Sequence[str | Path],
+    networks: Sequence[str] = ("descriptor",),
+    labels: Sequence[str] | None = None,
+) -> Path:
+    """Average ``networks`` of the exported ``directories`` (same model config) into ``out``;
+    ``labels`` (default: the folders) name them in the exported training record."""
+    if len(directories) < 2:
+        raise ValueError("soup: give at least two checkpoint folders")
+    loaded = [load_checkpoint(str(d)) for d in directories]
+    config = loaded[0][0]
+    for d, (other, _) in zip(directories[1:], loaded[1:]):
+        if other != config:
+            raise ValueError(f"{Path(d) / CONFIG_FILE}: another model config than {directories[0]}")
+    dtypes = {str(v.dtype) for v in np.load(Path(directories[0]) / PARAMS_FILE).values()}
+    parents = [
+        json.loads((Path(d) / CONFIG_FILE).read_text()).get("training", {}) for d in directories
+    ]
+    meta = {
+        **parents[0],
+        "soup": {
+            "of": [str(d) for d in (labels or directories)],
+            "networks": list(networks),
+            "parents": [{k: v for k, v in m.items() if k != "config"} for m in parents],
+        },
+    }
+    merged = soup([p for _, p in loaded], networks)
+    return export_pretrained(out, config, merged, meta, dtypes.pop() if len(dtypes) == 1 else None)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("out", help="folder to write params.npz + model_config.json to")
+    parser.add_argument("checkpoints", nargs="+", help="exported folders (or shipped names)")
+    parser.add_argument("--networks", nargs="+", default=["descriptor"])
+    args = parser.parse_args(argv)
+    directories = [_resolve(c) for c in args.checkpoints]
+    path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints)
+    print(f"{path}: {', '.join(args.networks)} averaged over {len(directories)} checkpoints")
+
+
+def _resolve(name: str) -> Path:
+    from c2f_jax.training.checkpointing import PRETRAINED_ROOT
+
+    path = Path(name)
+    return path if path.is_dir() else PRETRAINED_ROOT / name
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from c2f_jax.config import get_config
+from c2f_jax.model import Network
+from c2f_jax.training import checkpointing
+from c2f_jax.training.soup import average_params, main, soup, soup_checkpoints
+
+TINY = get_config("tiny")
+
+
+def _two_heads():
+    """Two tiny parameter sets sharing encoder and overlap head, with different descriptors."""
+    net = Network(TINY)
+    a = net.init(jax.random.key(1))
+    b = {**a, "descriptor": net.init(jax.random.key(2))["descriptor"]}
+    return a, b
+
+
+def test_average_is_the_elementwise_mean_and_a_fixed_point():
+    a, b = _two_heads()
+    mean = average_params([a["descriptor"], b["descriptor"]])
+    for m, x, y in zip(*(jax.tree.leaves(t) for t in (mean, a["descriptor"], b["descriptor"]))):
+        np.testing.assert_allclose(m, (np.asarray(x) + np.asarray(y)) / 2, rtol=1e-6, atol=1e-7)
+    same = average_params([a, a, a])
+    jax.tree.map(lambda p, q: np.testing.assert_allclose(p, q, rtol=1e-6), same, a)
+
+
+def test_soup_averages_only_the_named_network():
+    a, b = _two_heads()
+    merged = soup([a, b])
+    jax.tree.map(np.testing.assert_array_equal, merged["encoder"], a["encoder"])
+    jax.tree.map(np.testing.assert_array_equal, merged["overlap"], a["overlap"])
+    pairs = zip(jax.tree.leaves(merged["descriptor"]), jax.tree.leaves(a["descriptor"]))
+    assert any(not np.array_equal(m, x) for m, x in pairs)
+
+
+def test_soup_refuses_heads_of_different_encoders_and_unknown_networks():
+    a, b = _two_heads()
+    other = {**b, "encoder": Network(TINY).init(jax.random.key(3))["encoder"]}
+    with pytest.raises(ValueError, match="another 'encoder'"):
+        soup([a, other])
+    with pytest.raises(ValueError, match="unknown networks"):
+        soup([a, b], networks=("decoder",))
+    with pytest.raises(ValueError, match="another structure"):
+        average_params([a["descriptor"], a["overlap"]])
+
+
+def test_soup_checkpoints_round_trip_and_cli(tmp_path, capsys):
+    a, b = _two_heads()
+    checkpointing.export_pretrained(tmp_path / "a", TINY, a, {"best_step": 1}, "float16")
+    checkpointing.export_pretrained(tmp_path / "b", TINY, b, {"best_step": 2}, "float16")
+    main([str(tmp_path / "out"), str(tmp_path / "a"), str(tmp_path / "b")])
+    assert "descriptor averaged over 2 checkpoints" in capsys.readouterr().out
+    config, loaded = checkpointing.load_pretrained(str(tmp_path / "out"))
+    assert config == TINY
+    _, la = checkpointing.load_pretrained(str(tmp_path / "a"))
+    _, lb = checkpointing.load_pretrained(str(tmp_path / "b"))
+    expected = soup([la, lb])
+    # stored at the parents' float16
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, atol=1e-3), loaded, expected)
+    record = json.loads((tmp_path / "out" / checkpointing.CONFIG_FILE).read_text())["training"]
+    assert record["best_step"] == 1
+    assert [p["best_step"] for p in record["soup"]["parents"]] == [1, 2]
+    assert {str(v.dtype) for v in np.load(tmp_path / "out" / "params.npz").values()} == {"float16"}
+    with pytest.raises(ValueError, match="at least two"):
+        soup_checkpoints(tmp_path / "x", [tmp_path / "a"])
+    other_config = dataclasses.replace(TINY, top_k=TINY.top_k + 1)
+    checkpointing.export_pretrained(tmp_path / "s", other_config, b)
+    with pytest.raises(ValueError, match="another model config"):
+        soup_checkpoints(tmp_path / "x", [tmp_path / "a", tmp_path / "s"])
