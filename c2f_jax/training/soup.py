@@ -103,16 +103,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("checkpoints", nargs="+", help="exported folders (or shipped names)")
     parser.add_argument("--networks", nargs="+", default=["descriptor"])
     args = parser.parse_args(argv)
-    directories = [_resolve(c) for c in args.checkpoints]
-    path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints)
+    try:
+        directories = [_resolve(c) for c in args.checkpoints]
+        path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"soup: {err}") from err
     print(f"{path}: {', '.join(args.networks)} averaged over {len(directories)} checkpoints")
 
 
 def _resolve(name: str) -> Path:
+    """A checkpoint folder, or the folder of the shipped weights called ``name``."""
     from c2f_jax.training.checkpointing import PRETRAINED_ROOT
 
-    path = Path(name)
-    return path if path.is_dir() else PRETRAINED_ROOT / name
+    for path in (Path(name), PRETRAINED_ROOT / name):
+        if (path / CONFIG_FILE).is_file():
+            return path
+    raise FileNotFoundError(f"{name}: neither an exported checkpoint folder nor shipped weights")
 
 
 if __name__ == "__main__":
