@@ -69,6 +69,10 @@ def test_soup_checkpoints_round_trip_and_cli(tmp_path, capsys):
     assert {str(v.dtype) for v in np.load(tmp_path / "out" / "params.npz").values()} == {"float16"}
     with pytest.raises(SystemExit, match="neither an exported checkpoint folder"):
         main([str(tmp_path / "x"), str(tmp_path / "a"), str(tmp_path / "missing")])
+    before = (tmp_path / "a" / "params.npz").read_bytes()
+    with pytest.raises(SystemExit, match="already holds a checkpoint"):
+        main([str(tmp_path / "a"), str(tmp_path / "a"), str(tmp_path / "b")])
+    assert (tmp_path / "a" / "params.npz").read_bytes() == before
     with pytest.raises(ValueError, match="at least two"):
         soup_checkpoints(tmp_path / "x", [tmp_path / "a"])
     other_config = dataclasses.replace(TINY, top_k=TINY.top_k + 1)

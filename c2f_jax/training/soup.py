@@ -20,7 +20,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from c2f_jax.training.checkpointing import CONFIG_FILE, PARAMS_FILE, export_pretrained
+from c2f_jax.training.checkpointing import (
+    CONFIG_FILE,
+    PARAMS_FILE,
+    PRETRAINED_ROOT,
+    export_pretrained,
+)
 from c2f_jax.training.checkpointing import load_pretrained as load_checkpoint
 
 Params = dict[str, Any]
@@ -73,9 +78,12 @@ def soup_checkpoints(
     labels: Sequence[str] | None = None,
 ) -> Path:
     """Average ``networks`` of the exported ``directories`` (same model config) into ``out``;
-    ``labels`` (default: the folders) name them in the exported training record."""
+    ``labels`` (default: the folders) name them in the exported training record. Refuses an
+    ``out`` that already holds a checkpoint."""
     if len(directories) < 2:
         raise ValueError("soup: give at least two checkpoint folders")
+    if (Path(out) / CONFIG_FILE).exists():
+        raise FileExistsError(f"{out}: already holds a checkpoint; write the average elsewhere")
     loaded = [load_checkpoint(str(d)) for d in directories]
     config = loaded[0][0]
     for d, (other, _) in zip(directories[1:], loaded[1:]):
@@ -106,15 +114,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     try:
         directories = [_resolve(c) for c in args.checkpoints]
         path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints)
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, FileExistsError, ValueError) as err:
         raise SystemExit(f"soup: {err}") from err
     print(f"{path}: {', '.join(args.networks)} averaged over {len(directories)} checkpoints")
 
 
 def _resolve(name: str) -> Path:
     """A checkpoint folder, or the folder of the shipped weights called ``name``."""
-    from c2f_jax.training.checkpointing import PRETRAINED_ROOT
-
     for path in (Path(name), PRETRAINED_ROOT / name):
         if (path / CONFIG_FILE).is_file():
             return path
