@@ -205,6 +205,12 @@ def export_pretrained(
     return directory
 
 
+def pretrained_dir(name: str | Path, root: str | Path | None = None) -> Path:
+    """The folder of the weights called ``name``: ``name`` itself if it is a folder, else
+    ``<root>/<name>`` (default root: the shipped ``c2f_jax/pretrained/``)."""
+    return Path(name) if Path(name).is_dir() else Path(root or PRETRAINED_ROOT) / name
+
+
 def load_pretrained(name: str = "small", root: str | Path | None = None) -> tuple[ModelConfig, Any]:
     """The shipped weights called ``name``: ``(ModelConfig, params)``.
 
@@ -212,7 +218,7 @@ def load_pretrained(name: str = "small", root: str | Path | None = None) -> tupl
     """
     from c2f_jax.model import Network
 
-    directory = Path(name) if Path(name).is_dir() else Path(root or PRETRAINED_ROOT) / name
+    directory = pretrained_dir(name, root)
     config_path = directory / CONFIG_FILE
     if not config_path.exists():
         available = sorted(p.name for p in Path(root or PRETRAINED_ROOT).glob("*") if p.is_dir())

@@ -23,8 +23,8 @@ import numpy as np
 from c2f_jax.training.checkpointing import (
     CONFIG_FILE,
     PARAMS_FILE,
-    PRETRAINED_ROOT,
     export_pretrained,
+    pretrained_dir,
 )
 from c2f_jax.training.checkpointing import load_pretrained as load_checkpoint
 
@@ -121,9 +121,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 def _resolve(name: str) -> Path:
     """A checkpoint folder, or the folder of the shipped weights called ``name``."""
-    for path in (Path(name), PRETRAINED_ROOT / name):
-        if (path / CONFIG_FILE).is_file():
-            return path
+    path = pretrained_dir(name)
+    if (path / CONFIG_FILE).is_file():
+        return path
     raise FileNotFoundError(f"{name}: neither an exported checkpoint folder nor shipped weights")
 
 
