@@ -70,6 +70,12 @@ flags.DEFINE_float(
     "Added to the descriptor distance of a turned query view (select_turns > 1). "
     "Default: RecognizerConfig's (0.05).",
 )
+flags.DEFINE_float(
+    "verify_penalty",
+    None,
+    "Subtracted from the overlap score of a verified query view turned across its road (by 90 "
+    "or 270 degrees, the oblique views). Default: RecognizerConfig's (0: off).",
+)
 flags.DEFINE_list(
     "shifts",
     None,

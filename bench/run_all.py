@@ -66,6 +66,8 @@ TURN_OPTIONS = {
     "select_turns": "query views whose nearest descriptor distance selects the K candidates "
     "(1: the paper; 2: also turned 180 deg; 4: every quarter turn)",
     "turn_penalty": "added to the descriptor distance of a turned query view (--select-turns > 1)",
+    "verify_penalty": "subtracted from the tau of a verified query view turned across its road "
+    "(90 and 270 deg, oblique views; 0: off)",
     "shifts": "metres the query's sensor is moved along its x axis for more views, selected "
     "and verified (none: the paper; write --shifts=-4,4)",
     "oblique": "degrees the query is also turned by (its points rotated) for more verified views "

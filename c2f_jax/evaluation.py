@@ -55,6 +55,7 @@ class EvalConfig:
     whose descriptors are summed into each scan's descriptor; ``union_turns``: also verify the
     top ``k`` of the descriptor summed over that many views; ``select_turns``: query views whose
     nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
+    ``verify_penalty``: subtracted from the tau of a verified view turned across the road;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius``: near ties of tau broken by structure alignment (see
@@ -80,6 +81,7 @@ class EvalConfig:
     union_turns: int = RecognizerConfig.union_turns
     select_turns: int = RecognizerConfig.select_turns
     turn_penalty: float = RecognizerConfig.turn_penalty
+    verify_penalty: float = RecognizerConfig.verify_penalty
     shifts: tuple[float, ...] = RecognizerConfig.shifts
     oblique: tuple[float, ...] = RecognizerConfig.oblique
     select_oblique: bool = RecognizerConfig.select_oblique
@@ -399,6 +401,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         union_turns=config.union_turns,
         select_turns=config.select_turns,
         turn_penalty=config.turn_penalty,
+        verify_penalty=config.verify_penalty,
         shifts=config.shifts,
         oblique=config.oblique,
         select_oblique=config.select_oblique,

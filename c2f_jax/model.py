@@ -237,9 +237,12 @@ class Network:
         folded, grid = overlap.fold(ov), self.config.feature_shape[:2]
         return jax.vmap(lambda c: overlap.pair_verify(ov, query, c, grid, folded))(cands)
 
-    def apply_verify_turned(self, params: Params, query_views: jax.Array, cand_feats):
+    def apply_verify_turned(
+        self, params: Params, query_views: jax.Array, cand_feats, penalty: jax.Array | None = None
+    ):
         """Best overlap over the query's turned views: ``query_views`` ``[T, h, w, C]``
-        (:meth:`apply_encode_turns` of one scan), candidates as in :meth:`apply_verify`.
+        (:meth:`apply_encode_turns` of one scan), candidates as in :meth:`apply_verify`;
+        ``penalty`` ``[T]`` (optional) is subtracted from each view's tau before the maximum.
 
         Returns ``(tau [K], turn [K])``: the highest tau of each candidate over the views and
         the index of the view that gave it. The overlap head is not rotation-equivariant, so a
@@ -249,6 +252,8 @@ class Network:
             self._check(cand_feats, self.config.feature_shape, "cand_feats")
             cand_feats = self.apply_prepare_candidate(params, cand_feats)
         taus = jnp.stack([self.apply_verify(params, v, cand_feats)[0] for v in query_views])
+        if penalty is not None:
+            taus = taus - jnp.asarray(penalty, taus.dtype)[:, None]
         return jnp.max(taus, axis=0), jnp.argmax(taus, axis=0)
 
     apply_encoder = apply_encode

@@ -55,6 +55,10 @@ class RecognizerConfig:
     turned view. The database is unchanged and the views are those ``verify_turns`` encodes, so
     it costs only the views' descriptors. It compares per-view descriptors, so it needs
     ``describe_turns = 1`` and a descriptor config that pools no turns (else pass 1).
+    ``verify_penalty`` (default 0: off): subtracted from the tau of every verified view turned
+    across the query's road (by 90 or 270 degrees, the oblique views; not the 180 degree turn
+    of reverse revisits nor the shifted views) before each candidate keeps its best, so such a
+    view wins only by that margin.
     ``shifts`` (metres, default ``(-4, 4)``; ``()``: the paper): the query is also voxelized as
     seen from its sensor moved that far along its own x axis (back, forward), heading
     unchanged. Those views' descriptors join the selection (no penalty) and the overlap head
@@ -91,6 +95,7 @@ class RecognizerConfig:
     union_turns: int = 1
     select_turns: int = 4
     turn_penalty: float = 0.05
+    verify_penalty: float = 0.0
     shifts: tuple[float, ...] = (-4.0, 4.0)
     oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
     select_oblique: bool = True
@@ -128,8 +133,9 @@ class RecognizerConfig:
                 f"select_oblique compares the descriptors of single views: "
                 f"describe_turns={self.describe_turns} needs select_oblique=False"
             )
-        if not self.turn_penalty >= 0:
-            raise ValueError(f"turn_penalty must be >= 0, got {self.turn_penalty}")
+        for name in ("turn_penalty", "verify_penalty"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not (self.tie_margin >= 0 and self.tie_radius > 0):
             raise ValueError(
                 f"tie_margin must be >= 0 and tie_radius > 0, got {self.tie_margin}, "
@@ -253,10 +259,11 @@ def _kernels(network):
         return select_candidates(query_desc, db_desc, k, valid, turn_penalty)
 
     @jax.jit
-    def verify_at(params, query_views, entries, idx):
-        """Best tau of the query's views ``[T, h, w, C]`` against database rows ``idx``."""
+    def verify_at(params, query_views, entries, idx, penalty):
+        """Best tau of the query's views ``[T, h, w, C]`` against database rows ``idx``, each
+        view's ``penalty`` ``[T]`` subtracted."""
         rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
-        tau = network.apply_verify_turned(params, query_views, rows)[0]
+        tau = network.apply_verify_turned(params, query_views, rows, penalty)[0]
         return jnp.where(idx >= 0, tau, jnp.nan)
 
     @functools.partial(jax.jit, static_argnames="storage")
@@ -343,6 +350,12 @@ class PlaceRecognizer:
             penalty = np.concatenate([penalty, np.full(len(config.oblique), config.turn_penalty)])
         # per probe view: as it is, turned, shifted (, oblique)
         self._penalty = jnp.asarray(penalty, jnp.float32)
+        # per verified view: as it is, turned, shifted, oblique
+        verify_penalty = np.zeros(config.verify_turns + len(moves) - 1, np.float32)
+        across = [t for t in range(1, config.verify_turns) if 4 * t != 2 * config.verify_turns]
+        verify_penalty[across] = config.verify_penalty  # 90 and 270 degrees, not 180
+        verify_penalty[config.verify_turns + len(config.shifts) :] = config.verify_penalty
+        self._verify_penalty = jnp.asarray(verify_penalty)
 
     def __len__(self) -> int:
         return self._store.size
@@ -563,6 +576,7 @@ class PlaceRecognizer:
                 feat,
                 entries,
                 jnp.asarray(padded[i : i + size]),
+                self._verify_penalty,
             )
             for i in range(0, len(padded), size)
         ]

@@ -220,3 +220,34 @@ def test_shipped_weights_load_for_the_demo():
     net, params = evaluation.load_model(evaluation.EvalConfig())
     assert net.config.name == "small"
     assert set(params) == {"encoder", "descriptor", "overlap"}
+
+
+def test_every_recognizer_option_of_an_evaluation_reaches_the_recognizer():
+    """The view, penalty and tie-break options ``EvalConfig`` shares with ``RecognizerConfig``
+    are passed through by ``recognizer_config`` (none silently left at its default)."""
+    from c2f_jax.pipeline import RecognizerConfig
+
+    shared = {f.name for f in dataclasses.fields(RecognizerConfig)} & {
+        f.name for f in dataclasses.fields(evaluation.EvalConfig)
+    }
+    changed = {
+        "mode": "ad",
+        "k": 7,
+        "exclude": 3,
+        "threshold": 0.7,
+        "verify_turns": 2,
+        "union_turns": 2,
+        "select_turns": 2,
+        "turn_penalty": 0.2,
+        "verify_penalty": 0.1,
+        "shifts": (-2.0,),
+        "oblique": (30.0,),
+        "select_oblique": False,
+        "tie_margin": 0.02,
+        "tie_radius": 5.0,
+    }
+    assert set(changed) <= shared
+    got = evaluation.recognizer_config(evaluation.EvalConfig(**changed), num_scans=100)
+    for name in shared:
+        want = changed.get(name, getattr(evaluation.EvalConfig, name))
+        assert getattr(got, name) == want, name

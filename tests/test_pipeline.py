@@ -159,6 +159,8 @@ def test_bad_config():
         RecognizerConfig(storage="float8")
     with pytest.raises(ValueError, match="verify_turns"):
         RecognizerConfig(verify_turns=3)
+    with pytest.raises(ValueError, match="verify_penalty"):
+        RecognizerConfig(verify_penalty=-0.1)
 
 
 @pytest.mark.parametrize(
@@ -439,3 +441,45 @@ def test_select_oblique_finds_a_scan_seen_turned_between_quarter_turns():
     assert result.distances[0] == pytest.approx(cfg.turn_penalty, abs=0.02)
     assert before.distances[0] > result.distances[0] + 0.02
     assert rec._penalty.shape == (cfg.select_turns + 1,)
+
+
+@pytest.mark.parametrize("penalty", [0.05, 10.0])
+def test_verify_penalty_discounts_only_the_views_across_the_road(penalty):
+    """Each candidate's tau is max(tau over the views along the road, tau over all - penalty):
+    the query as it is, turned by 180 degrees and shifted is not discounted, turned by 90 and
+    270 degrees and obliquely it is; a large penalty leaves the taus of the views along."""
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:16]]
+    base = RecognizerConfig(
+        mode="cf",
+        k=8,
+        num_ranked=8,
+        exclude=0,
+        verify_turns=4,
+        select_turns=4,
+        shifts=(4.0,),
+        oblique=(45.0,),
+        select_oblique=False,
+        tie_margin=0.0,
+    )
+    recognizers = {
+        "all": PlaceRecognizer(net, params, base),
+        "along": PlaceRecognizer(
+            net, params, dataclasses.replace(base, verify_turns=2, oblique=())
+        ),
+        "penalised": PlaceRecognizer(
+            net, params, dataclasses.replace(base, verify_penalty=penalty)
+        ),
+    }
+    for rec in recognizers.values():
+        for cloud in clouds[:12]:
+            rec.add(cloud)
+    across_won = False
+    for cloud in clouds[12:]:
+        got = {name: rec.query(cloud) for name, rec in recognizers.items()}
+        across_won |= bool(np.any(got["all"].taus > got["along"].taus + 1e-3))
+        np.testing.assert_array_equal(got["penalised"].candidates, got["all"].candidates)
+        np.testing.assert_array_equal(got["along"].candidates, got["all"].candidates)
+        want = np.maximum(got["along"].taus, got["all"].taus - penalty)
+        np.testing.assert_allclose(got["penalised"].taus, want, atol=1e-5)
+    assert across_won  # a view across scores higher somewhere: not vacuous
