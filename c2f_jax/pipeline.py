@@ -352,8 +352,9 @@ class PlaceRecognizer:
         self._penalty = jnp.asarray(penalty, jnp.float32)
         # per verified view: as it is, turned, shifted, oblique
         verify_penalty = np.zeros(config.verify_turns + len(moves) - 1, np.float32)
-        across = [t for t in range(1, config.verify_turns) if 4 * t != 2 * config.verify_turns]
-        verify_penalty[across] = config.verify_penalty  # 90 and 270 degrees, not 180
+        reverse = config.verify_turns // 2  # the view turned by 180 degrees
+        across = [t for t in range(1, config.verify_turns) if t != reverse]
+        verify_penalty[across] = config.verify_penalty
         verify_penalty[config.verify_turns + len(config.shifts) :] = config.verify_penalty
         self._verify_penalty = jnp.asarray(verify_penalty)
 
