@@ -351,11 +351,11 @@ class PlaceRecognizer:
         # per probe view: as it is, turned, shifted (, oblique)
         self._penalty = jnp.asarray(penalty, jnp.float32)
         # per verified view: as it is, turned, shifted, oblique
-        verify_penalty = np.zeros(config.verify_turns + len(moves) - 1, np.float32)
-        reverse = config.verify_turns // 2  # the view turned by 180 degrees
-        across = [t for t in range(1, config.verify_turns) if t != reverse]
-        verify_penalty[across] = config.verify_penalty
-        verify_penalty[config.verify_turns + len(config.shifts) :] = config.verify_penalty
+        turns, shifts = config.verify_turns, len(config.shifts)
+        verify_penalty = np.zeros(turns + shifts + len(config.oblique), np.float32)
+        reverse = turns // 2  # the view turned by 180 degrees
+        verify_penalty[[t for t in range(1, turns) if t != reverse]] = config.verify_penalty
+        verify_penalty[turns + shifts :] = config.verify_penalty
         self._verify_penalty = jnp.asarray(verify_penalty)
 
     def __len__(self) -> int:
