@@ -60,6 +60,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.data.val_stride = 10
     c.data.val_limit = 0
     c.data.cache_dir = ""  # default: c2f_jax.paths.cache_dir() / "training"
+    c.data.workers = 0  # processes rendering the missing caches at once (0: one per core)
 
     c.augment = ml_collections.ConfigDict()
     c.augment.yaw_prob = 0.8
@@ -79,6 +80,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.stage1.radius = 1  # cells
     c.stage1.per_sample_weights = False  # positive fraction p per map instead of per batch
     c.stage1.pair_weight = 2.0  # weight of the pair-level BCE of tau (0: per-cell loss only)
+    c.stage1.loader_threads = 1  # threads building batches ahead (re-voxelizing augmentation)
     c.stage1.val_pairs = 48
     c.stage1.log_every = 5
     c.stage1.eval_every = 100

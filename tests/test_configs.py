@@ -13,7 +13,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 import recall_split  # noqa: E402
 import run_all  # noqa: E402
 
-from configs import default, paper, small  # noqa: E402
+from configs import default, gpu, paper, small  # noqa: E402
 
 EVAL_TRAJECTORIES = set(run_all.SEQUENCES) | set(recall_split.SEQUENCES)
 EVAL_SEEDS = {0, 1}  # the evaluation worlds and the held-out ones (bench --seed 1)
@@ -29,7 +29,7 @@ def _sim_sources(text: str) -> list[tuple[str, int]]:
     return out
 
 
-@pytest.mark.parametrize("module", [default, small, paper], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [default, small, paper, gpu], ids=lambda m: m.__name__)
 def test_training_worlds_and_trajectories_are_disjoint_from_evaluation_and_validation(module):
     config = module.get_config()
     train = _sim_sources(config.data.train)
@@ -69,3 +69,13 @@ def test_eighteenth_session_worlds_are_new_and_disjoint_from_evaluation_and_vali
 def test_small_config_names_its_extra_sources_when_asked_for_an_unknown_one():
     with pytest.raises(ValueError, match="configs/small.py.*'nineteenth'.*eighteenth"):
         small.get_config("nineteenth")
+
+
+def test_gpu_config_is_the_small_recipe_with_larger_batches_and_budgets():
+    shipped, fast = small.get_config(), gpu.get_config()
+    assert fast.data == shipped.data and fast.model == shipped.model
+    assert fast.stages == "1,2,3" and fast.export_dir == ""
+    for stage in ("stage1", "stage2", "stage3"):
+        assert 0 < fast[stage].time_budget_min <= 2.0
+    assert fast.stage1.batch_size * fast.stage1.steps >= 10 * 4 * 1200  # 10x the shipped pairs
+    assert fast.stage3.rank_shifts == (-4.0, 4.0) and fast.stage3.rank_select_turns == 4

@@ -8,7 +8,7 @@ import pytest
 from c2f_jax.config import get_config
 from c2f_jax.model import Network
 from c2f_jax.training import checkpointing
-from c2f_jax.training.cache import augment_bev, load_scan_set
+from c2f_jax.training.cache import augment_bev, build_caches, load_scan_set
 from c2f_jax.training.data import AugmentConfig, PairSampler, PlaceSampler, TripletSampler
 from c2f_jax.training.losses import (
     in_batch_lazy_triplet,
@@ -46,6 +46,23 @@ def seq():
 def scans(tmp_path_factory, seq):
     root = tmp_path_factory.mktemp("cache")
     return load_scan_set(["synthetic:3:60", "synthetic:4:30"], SMALL.voxel, root=root)
+
+
+def test_caches_built_in_processes_equal_those_built_alone(tmp_path):
+    specs = ["synthetic:5:12", "synthetic:6:10", "synthetic:5:12"]
+    build_caches([(s, 2, 0) for s in specs], TINY.voxel, root=tmp_path / "pool", workers=2)
+    assert len(list((tmp_path / "pool").glob("*.npz"))) == 2  # built there, not by the load
+    pooled = load_scan_set(specs[:2], TINY.voxel, stride=2, root=tmp_path / "pool")
+    alone = load_scan_set(specs[:2], TINY.voxel, stride=2, root=tmp_path / "alone")
+    assert len(pooled) == 11
+    for field in ("bits", "poses", "positions", "frames", "seq"):
+        np.testing.assert_array_equal(getattr(pooled, field), getattr(alone, field))
+
+
+def test_a_bad_source_in_a_process_names_itself(tmp_path):
+    jobs = [("synthetic:5:12", 1, 0), ("sim:no_such_route", 1, 0)]
+    with pytest.raises(RuntimeError, match="(?s)'sim:no_such_route' failed.*expected sim:"):
+        build_caches(jobs, TINY.voxel, root=tmp_path, workers=2)
 
 
 def test_feature_occupancy_matches_network_mask():

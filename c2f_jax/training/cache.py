@@ -7,9 +7,15 @@ occupancy grid), ``poses`` ``[N, 4, 4]``, ``positions`` ``[N, 2]``, ``timestamps
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,6 +88,7 @@ def build_sequence_cache(
     stride: int = 1,
     limit: int = 0,
     root: Path | None = None,
+    progress: bool = True,
 ) -> Path:
     """Voxelize every ``stride``-th scan (at most ``limit`` if > 0) of ``spec`` once; returns the file."""
     root = Path(root) if root is not None else cache_dir() / "training"
@@ -99,7 +106,9 @@ def build_sequence_cache(
         rows = rows[:limit]
     frames = np.asarray(own)[rows] if own is not None else rows
     bits, poses = [], []
-    for r, f in zip(tqdm(rows, desc=f"cache {spec}", unit="scan", leave=False), frames):
+    for r, f in zip(
+        tqdm(rows, desc=f"cache {spec}", unit="scan", leave=False, disable=not progress), frames
+    ):
         scan = seq[int(r)]
         grid = np.asarray(voxelize_scan(scan.points, voxel, source=f"{spec}#{f}"))
         bits.append(np.packbits(grid.reshape(-1)))
@@ -117,6 +126,73 @@ def build_sequence_cache(
     )
     tmp.replace(path)
     return path
+
+
+def _job_argument(spec, voxel, sensor, stride, limit, root) -> str:
+    fields = dict(spec=spec, voxel=dataclasses.asdict(voxel), sensor=sensor, stride=stride)
+    return json.dumps(dict(fields, limit=limit, root=str(root)))
+
+
+def _build_from_argument(text: str) -> Path:
+    job = json.loads(text)
+    voxel = VoxelConfig(**{k: tuple(v) for k, v in job.pop("voxel").items()})
+    return build_sequence_cache(voxel=voxel, progress=False, **job)
+
+
+def _start(job: tuple, log) -> subprocess.Popen:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")  # one scan at a time: never claim an accelerator
+    command = [sys.executable, "-m", "c2f_jax.training.cache", _job_argument(*job)]
+    return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=log)
+
+
+def build_caches(
+    jobs: list[tuple[str, int, int]],
+    voxel: VoxelConfig,
+    sensor: str = "hdl64",
+    root: Path | None = None,
+    workers: int = 0,
+) -> None:
+    """Build the missing caches of ``jobs`` ``[(spec, stride, limit)]``, ``workers`` at a time.
+
+    ``workers`` 0 means one process per core. Each cache is built whole by one child process
+    (``python -m c2f_jax.training.cache``), exactly as :func:`build_sequence_cache` builds it
+    alone, with JAX on the CPU. A failed child stops the others and raises ``RuntimeError``
+    naming its source, with the end of its error output.
+    """
+    root = Path(root) if root is not None else cache_dir() / "training"
+    todo = list(
+        dict.fromkeys(
+            (spec, voxel, sensor, max(1, int(stride)), int(limit), root)
+            for spec, stride, limit in jobs
+            if not _cache_path(spec, sensor, max(1, int(stride)), int(limit), voxel, root).exists()
+        )
+    )
+    count = min(len(todo), workers if workers > 0 else os.cpu_count() or 1)
+    if count < 2:
+        for spec, *rest in todo:
+            build_sequence_cache(spec, *rest)
+        return
+    running: dict[subprocess.Popen, tuple] = {}
+    bar = tqdm(total=len(todo), desc=f"render caches ({count} processes)", unit="seq")
+    with bar, contextlib.ExitStack() as logs:
+        try:
+            while todo or running:
+                while todo and len(running) < count:
+                    job, log = todo.pop(0), logs.enter_context(tempfile.TemporaryFile())
+                    running[_start(job, log)] = (job, log)
+                time.sleep(0.2)
+                for child in [c for c in running if c.poll() is not None]:
+                    job, log = running.pop(child)
+                    if child.returncode != 0:
+                        log.seek(0)
+                        tail = log.read().decode(errors="replace").strip().splitlines()[-5:]
+                        message = "\n".join(tail)
+                        raise RuntimeError(f"building the cache of {job[0]!r} failed:\n{message}")
+                    bar.update()
+        finally:
+            for child in running:
+                child.kill()
+                child.wait()
 
 
 @dataclass
@@ -170,10 +246,13 @@ def load_scan_set(
     stride: int = 1,
     limit: int = 0,
     root: Path | None = None,
+    workers: int = 1,
 ) -> ScanSet:
-    """Build (once) and load the caches of ``specs`` into one :class:`ScanSet`."""
+    """Build (once; ``workers`` processes, as :func:`build_caches`) and load the caches of
+    ``specs`` into one :class:`ScanSet`."""
     if not specs:
         raise ValueError("no data sources given")
+    build_caches([(spec, stride, limit) for spec in specs], voxel, sensor, root, workers)
     parts = []
     for spec in tqdm(specs, desc="sources", unit="seq"):
         with np.load(build_sequence_cache(spec, voxel, sensor, stride, limit, root)) as f:
@@ -224,3 +303,7 @@ def augment_bev(
         az = np.mod(np.arctan2(points[:, 1], points[:, 0]) - start, 2 * np.pi)
         points = points[az >= width]
     return voxelize_numpy(points, voxel)
+
+
+if __name__ == "__main__":  # a child of build_caches: one cache, from its JSON argument
+    _build_from_argument(sys.argv[1])

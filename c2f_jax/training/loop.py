@@ -12,11 +12,11 @@ Workdir layout::
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
-import queue
-import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from c2f_jax.config import ModelConfig, get_config
 from c2f_jax.model import Network
 from c2f_jax.training import checkpointing as ckpt_lib
 from c2f_jax.training import evaluate, steps
-from c2f_jax.training.cache import ScanSet, load_scan_set, parse_sources
+from c2f_jax.training.cache import ScanSet, build_caches, load_scan_set, parse_sources
 from c2f_jax.training.data import (
     AugmentConfig,
     PairSampler,
@@ -86,6 +86,9 @@ def _augment(config) -> AugmentConfig:
 def _load_sets(config, model: ModelConfig) -> tuple[ScanSet, ScanSet]:
     d = config.data
     root = Path(d.cache_dir) if d.cache_dir else None
+    jobs = [(spec, d.stride, d.limit) for spec in parse_sources(d.train)]
+    jobs += [(spec, d.val_stride, d.val_limit) for spec in parse_sources(d.val)]
+    build_caches(jobs, model.voxel, d.sensor, root, int(d.get("workers", 0)))
     train = load_scan_set(parse_sources(d.train), model.voxel, d.sensor, d.stride, d.limit, root)
     val = load_scan_set(
         parse_sources(d.val), model.voxel, d.sensor, d.val_stride, d.val_limit, root
@@ -94,26 +97,29 @@ def _load_sets(config, model: ModelConfig) -> tuple[ScanSet, ScanSet]:
 
 
 class _Prefetch:
-    """Builds batches ``make(step)`` for ``range(start, stop)`` in a background thread."""
+    """Builds batches ``make(step)`` for ``range(start, stop)`` ahead of use in ``threads``
+    background threads; :meth:`get` hands them out in step order (``make`` must be a pure
+    function of the step, as the samplers' ``batch`` is)."""
 
-    def __init__(self, make, start: int, stop: int, depth: int = 2):
-        self._q: queue.Queue = queue.Queue(depth)
-        self._thread = threading.Thread(target=self._run, args=(make, start, stop), daemon=True)
-        self._thread.start()
+    def __init__(self, make, start: int, stop: int, threads: int = 1, depth: int = 2):
+        self._pool = ThreadPoolExecutor(max(1, threads), thread_name_prefix="batches")
+        self._make, self._steps = make, iter(range(start, stop))
+        self._pending: collections.deque = collections.deque()
+        for _ in range(max(1, threads) + depth - 1):
+            self._submit()
 
-    def _run(self, make, start, stop):
-        for step in range(start, stop):
-            try:
-                self._q.put((step, make(step), None))
-            except Exception as err:  # noqa: BLE001 -- re-raised in the consumer
-                self._q.put((step, None, err))
-                return
+    def _submit(self) -> None:
+        step = next(self._steps, None)
+        if step is not None:
+            self._pending.append((step, self._pool.submit(self._make, step)))
 
     def get(self):
-        step, batch, err = self._q.get()
-        if err is not None:
-            raise err
-        return step, batch
+        step, future = self._pending.popleft()
+        self._submit()
+        return step, future.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _check_finite(value: float, stage: int, step: int, workdir: Path) -> None:
@@ -136,12 +142,13 @@ def _fit(
     workdir: Path,
     examples_per_step: int,
     on_step=None,
-    prefetch: bool = False,
+    prefetch: int = 0,
 ) -> dict:
-    """The shared loop: steps, logging, validation, periodic and best checkpoints."""
+    """The shared loop: steps, logging, validation, periodic and best checkpoints; batches are
+    built ahead in ``prefetch`` threads (0: when needed, in the loop)."""
     start, total = int(state["step"]), int(cfg.steps)
     log.truncate(stage, start)
-    feed = _Prefetch(next_batch, start, total) if prefetch else None
+    feed = _Prefetch(next_batch, start, total, prefetch) if prefetch > 0 else None
     bar = tqdm(total=total, initial=start, desc=f"stage {stage}", unit="step", dynamic_ncols=True)
     tic, window = time.perf_counter(), []
     deadline = time.time() + 60 * cfg.time_budget_min if cfg.time_budget_min > 0 else None
@@ -190,6 +197,8 @@ def _fit(
             log.write(stage=stage, step=done, stopped_early=True, time=time.time())
             break
     bar.close()
+    if feed is not None:
+        feed.close()
     ckpt.wait()
     return state
 
@@ -290,7 +299,7 @@ def run_stage1(
             log,
             workdir,
             c.batch_size,
-            prefetch=True,
+            prefetch=max(1, int(c.get("loader_threads", 1))),
         )
         best, summary = _stage_result(ckpt, abstract, 1, "iou", tic)
     _export(config, model, best, summary)
@@ -519,7 +528,7 @@ def run_stage2(
             workdir,
             c.batch_size,
             on_step=mine,
-            prefetch=end_to_end or in_batch,
+            prefetch=int(end_to_end or in_batch),
         )
         best, summary = _stage_result(ckpt, abstract, 2, "recall1", tic)
     _export(config, model, best, summary)
