@@ -32,6 +32,7 @@ from c2f_jax.evaluation import (
     compute_metrics,
     load_model,
     load_sequence,
+    prerender_sim,
     recognizer_config,
     run_sequence,
 )
@@ -57,6 +58,9 @@ def parse(argv=None) -> argparse.Namespace:
     add_turn_options(parser)
     parser.add_argument("--out", default=None, help="default: <cache>/recall_split")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
+    parser.add_argument(
+        "--render-workers", type=int, default=0, help="processes rendering missing scans (0: cores)"
+    )
     return parser.parse_args(argv)
 
 
@@ -118,6 +122,7 @@ def main(argv=None) -> None:
     for seq in args.sequences:
         given = {name: getattr(args, name) for name in EVAL_FIELDS}
         config = EvalConfig(dataset="sim", sequence=seq, **given)
+        prerender_sim(config, args.render_workers)
         runs[seq] = sequence_recall(config, progress=args.progress, run_dir=out / "runs" / seq)
         print(f"{seq}: {runs[seq]['scans']} scans in {runs[seq]['wall_s']:.0f} s", flush=True)
     out.mkdir(parents=True, exist_ok=True)

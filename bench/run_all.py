@@ -35,7 +35,7 @@ import numpy as np
 
 from c2f_jax import metrics
 from c2f_jax.config import TURNS
-from c2f_jax.evaluation import EvalConfig, evaluate
+from c2f_jax.evaluation import EvalConfig, evaluate, prerender_sim
 from c2f_jax.paths import cache_dir
 from c2f_jax.pipeline import RecognizerConfig
 from c2f_jax.report import jsonable
@@ -153,6 +153,9 @@ def parse() -> argparse.Namespace:
     )
     parser.add_argument("--out", default=None, help="default: <cache>/run_all")
     parser.add_argument("--no-scan-context", dest="scan_context", action="store_false")
+    parser.add_argument(
+        "--render-workers", type=int, default=0, help="processes rendering missing scans (0: cores)"
+    )
     add_turn_options(parser)
     args = parser.parse_args()
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
@@ -211,7 +214,9 @@ def evaluate_sequence(args, checkpoint: str, model: str | None, seq: str) -> dic
             run["runtime_rows"] = runtime_rows(run["runtime"])
             return run
     t0 = time.perf_counter()
-    folder, result = evaluate(eval_config(args, checkpoint, model, seq))
+    config = eval_config(args, checkpoint, model, seq)
+    prerender_sim(config, args.render_workers)
+    folder, result = evaluate(config)
     run = {
         "key": key,
         "folder": str(folder),

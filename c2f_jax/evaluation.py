@@ -322,6 +322,27 @@ def _demo_sequence(config: EvalConfig):
     )
 
 
+def prerender_sim(config: EvalConfig, workers: int = 0, min_scans: int = 100) -> int:
+    """For ``dataset="sim"``, render the scans :func:`load_sequence` will read and its cache
+    lacks, first, in ``workers`` processes (0: one per core) of at least ``min_scans`` scans
+    (:func:`c2f_jax.sim.prerender.prerender`); returns how many were rendered (0 for other
+    datasets)."""
+    if config.dataset != "sim":
+        return 0
+    from c2f_jax.sim.prerender import prerender
+
+    config = config.resolved()
+    return prerender(
+        config.sequence,
+        config.seed,
+        stride=config.stride,
+        limit=config.limit,
+        cache=config.root or True,
+        workers=workers,
+        min_scans=min_scans,
+    )
+
+
 class Subsequence:
     """Every ``stride``-th scan of ``base`` (at most ``limit``), same sequence interface."""
 

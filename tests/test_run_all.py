@@ -29,6 +29,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         select_oblique=False,
         tie_margin=0.0,
         tie_radius=10.0,
+        render_workers=1,
         out=tmp_path,
     )
     return argparse.Namespace(**{**base, **changes})

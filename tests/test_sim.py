@@ -279,3 +279,32 @@ def test_default_cache_folder_is_keyed_by_renderer_version_and_configs(monkeypat
     assert other_world.cache_root != base
     monkeypatch.setattr(source, "RENDER_VERSION", source.RENDER_VERSION + 1)
     assert SimSequence(loop, seed=0, sensor=TINY, limit=2, cache=True).cache_root != base
+
+
+def test_prerender_fills_the_cache_with_the_scans_the_sequence_renders(tmp_path):
+    from c2f_jax.sim.prerender import missing_scans, prerender
+
+    seq = SimSequence("04", seed=5, sensor="tiny", limit=7, cache=tmp_path)
+    seq[2]  # one scan already cached
+    assert missing_scans(seq) == [0, 1, 3, 4, 5, 6]
+    assert prerender("04", 5, "tiny", limit=7, cache=tmp_path, workers=4) == 0  # too few
+    done = prerender("04", 5, "tiny", limit=7, cache=tmp_path, workers=2, min_scans=2)
+    assert done == 6 and missing_scans(seq) == []
+    fresh = SimSequence("04", seed=5, sensor="tiny", limit=7)
+    for i in (0, 5):
+        np.testing.assert_array_equal(seq[i].points, fresh.render(i).points)
+    assert prerender("04", 5, "tiny", limit=7, cache=False, workers=1) == 0  # one process
+    with pytest.raises(ValueError, match="needs a disk cache"):
+        prerender("04", 5, "tiny", limit=7, cache=False, workers=2)
+
+
+def test_prerender_of_an_evaluation_renders_what_it_will_read(tmp_path):
+    from c2f_jax.evaluation import EvalConfig, load_sequence, prerender_sim
+    from c2f_jax.sim.prerender import missing_scans
+
+    config = EvalConfig(dataset="sim", sequence="04", stride=40, root=str(tmp_path))
+    assert prerender_sim(config, workers=2) == 0  # 7 scans: fewer than 100 a process
+    assert prerender_sim(dataclasses.replace(config, dataset="kitti"), workers=2) == 0
+    assert len(missing_scans(load_sequence(config))) == 7
+    assert prerender_sim(config, workers=2, min_scans=3) == 7
+    assert missing_scans(load_sequence(config)) == []

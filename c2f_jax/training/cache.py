@@ -7,15 +7,10 @@ occupancy grid), ``poses`` ``[N, 4, 4]``, ``positions`` ``[N, 2]``, ``timestamps
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
-import os
-import subprocess
 import sys
-import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +20,7 @@ from tqdm import tqdm
 from c2f_jax.config import VoxelConfig
 from c2f_jax.paths import cache_dir
 from c2f_jax.sim.render import RENDER_VERSION
+from c2f_jax.subprocesses import run_modules, worker_count
 from c2f_jax.voxelize import voxelize_numpy, voxelize_scan
 
 CACHE_VERSION = 1
@@ -139,12 +135,6 @@ def _build_from_argument(text: str) -> Path:
     return build_sequence_cache(voxel=voxel, progress=False, **job)
 
 
-def _start(job: tuple, log) -> subprocess.Popen:
-    env = dict(os.environ, JAX_PLATFORMS="cpu")  # one scan at a time: never claim an accelerator
-    command = [sys.executable, "-m", "c2f_jax.training.cache", _job_argument(*job)]
-    return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=log)
-
-
 def build_caches(
     jobs: list[tuple[str, int, int]],
     voxel: VoxelConfig,
@@ -155,9 +145,9 @@ def build_caches(
     """Build the missing caches of ``jobs`` ``[(spec, stride, limit)]``, ``workers`` at a time.
 
     ``workers`` 0 means one process per core. Each cache is built whole by one child process
-    (``python -m c2f_jax.training.cache``), exactly as :func:`build_sequence_cache` builds it
-    alone, with JAX on the CPU. A failed child stops the others and raises ``RuntimeError``
-    naming its source, with the end of its error output.
+    (``python -m c2f_jax.training.cache``, :func:`c2f_jax.subprocesses.run_modules`), exactly as
+    :func:`build_sequence_cache` builds it alone; a failed child raises ``RuntimeError``
+    naming its source.
     """
     root = Path(root) if root is not None else cache_dir() / "training"
     todo = list(
@@ -167,32 +157,16 @@ def build_caches(
             if not _cache_path(spec, sensor, max(1, int(stride)), int(limit), voxel, root).exists()
         )
     )
-    count = min(len(todo), workers if workers > 0 else os.cpu_count() or 1)
+    count = worker_count(workers, len(todo))
     if count < 2:
         for spec, *rest in todo:
             build_sequence_cache(spec, *rest)
         return
-    running: dict[subprocess.Popen, tuple] = {}
-    bar = tqdm(total=len(todo), desc=f"render caches ({count} processes)", unit="seq")
-    with bar, contextlib.ExitStack() as logs:
-        try:
-            while todo or running:
-                while todo and len(running) < count:
-                    job, log = todo.pop(0), logs.enter_context(tempfile.TemporaryFile())
-                    running[_start(job, log)] = (job, log)
-                time.sleep(0.2)
-                for child in [c for c in running if c.poll() is not None]:
-                    job, log = running.pop(child)
-                    if child.returncode != 0:
-                        log.seek(0)
-                        tail = log.read().decode(errors="replace").strip().splitlines()[-5:]
-                        message = "\n".join(tail)
-                        raise RuntimeError(f"building the cache of {job[0]!r} failed:\n{message}")
-                    bar.update()
-        finally:
-            for child in running:
-                child.kill()
-                child.wait()
+    commands = [
+        (f"building the cache of {job[0]!r}", ["c2f_jax.training.cache", _job_argument(*job)])
+        for job in todo
+    ]
+    run_modules(commands, count, f"render caches ({count} processes)")
 
 
 @dataclass
