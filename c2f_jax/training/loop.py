@@ -98,8 +98,8 @@ def _load_sets(config, model: ModelConfig) -> tuple[ScanSet, ScanSet]:
 
 class _Prefetch:
     """Builds batches ``make(step)`` for ``range(start, stop)`` ahead of use in ``threads``
-    background threads; :meth:`get` hands them out in step order (``make`` must be a pure
-    function of the step, as the samplers' ``batch`` is)."""
+    background threads; :meth:`get` hands them out in step order. With several threads,
+    ``make`` runs concurrently: stage 1's ``PairSampler.batch`` is a pure function of the step."""
 
     def __init__(self, make, start: int, stop: int, threads: int = 1, depth: int = 2):
         self._pool = ThreadPoolExecutor(max(1, threads), thread_name_prefix="batches")
