@@ -6,7 +6,7 @@
 #     --only-binary=:all: --python-version 3.12 --platform manylinux2014_x86_64 -d .whl \
 #     ml-collections==1.1.0 orbax-checkpoint==0.12.13
 #   device run, carry [".whl"]:   timeout 590 bash bench/device_train.sh
-#   here, a dry run on the CPU:   SMOKE=1 bash bench/device_train.sh   (toy sizes, ~5 min)
+#   here, a dry run on the CPU:   SMOKE=1 bash bench/device_train.sh   (toy sizes, ~8 min)
 #
 # Writes to $OUT (default .cache/device_out): device.log (versions, a pre-flight of the
 # checkpoint and training tests, timings, the step-rate table), train.log, paper.log,
