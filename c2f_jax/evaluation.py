@@ -312,8 +312,12 @@ def _demo_sequence(config: EvalConfig):
     back from ``--root`` or the project cache (``c2f_jax.paths.cache_dir() / "sim"``)."""
     from c2f_jax import datasets
 
-    return datasets.load(
-        "sim",
+    return datasets.load("sim", **_sim_arguments(config))
+
+
+def _sim_arguments(config: EvalConfig) -> dict[str, Any]:
+    """The ``SimSequence`` arguments of a ``sim`` evaluation (its renders cached on disk)."""
+    return dict(
         trajectory=config.sequence,
         seed=config.seed,
         stride=config.stride,
@@ -331,16 +335,7 @@ def prerender_sim(config: EvalConfig, workers: int = 0, min_scans: int = 100) ->
         return 0
     from c2f_jax.sim.prerender import prerender
 
-    config = config.resolved()
-    return prerender(
-        config.sequence,
-        config.seed,
-        stride=config.stride,
-        limit=config.limit,
-        cache=config.root or True,
-        workers=workers,
-        min_scans=min_scans,
-    )
+    return prerender(**_sim_arguments(config.resolved()), workers=workers, min_scans=min_scans)
 
 
 class Subsequence:

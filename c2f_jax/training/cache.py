@@ -150,13 +150,12 @@ def build_caches(
     naming its source.
     """
     root = Path(root) if root is not None else cache_dir() / "training"
-    todo = list(
-        dict.fromkeys(
-            (spec, voxel, sensor, max(1, int(stride)), int(limit), root)
-            for spec, stride, limit in jobs
-            if not _cache_path(spec, sensor, max(1, int(stride)), int(limit), voxel, root).exists()
-        )
-    )
+    wanted = dict.fromkeys((spec, max(1, int(stride)), int(limit)) for spec, stride, limit in jobs)
+    todo = [
+        (spec, voxel, sensor, stride, limit, root)
+        for spec, stride, limit in wanted
+        if not _cache_path(spec, sensor, stride, limit, voxel, root).exists()
+    ]
     count = worker_count(workers, len(todo))
     if count < 2:
         for spec, *rest in todo:
