@@ -2,10 +2,10 @@
 
     bash bench/device_train.sh        # on the lent machine: renders, trains, exports to $OUT
 
-Stage 1 sees 16 pairs a step for up to 3000 steps (48,000 pairs, five times the
-9,200 the shipped encoder saw to its exported steps), stage 2 and 3 the shipped recipes (configs/small.py) with larger batches; each
-stage stops at its time budget, checkpointed, and exports its best weights. Every cache is
-rendered first, one process per core.
+Stage 1 sees 16 pairs a step for up to 3000 steps (48,000 pairs, five times the 9,200 the
+shipped encoder saw to its exported steps), stage 2 and 3 the shipped recipes
+(configs/small.py) with larger batches; each stage stops at its time budget, checkpointed, and
+exports its best weights. Every cache is rendered first, one process per core.
 """
 
 from configs import small
