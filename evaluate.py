@@ -68,7 +68,7 @@ flags.DEFINE_float(
     "turn_penalty",
     None,
     "Added to the descriptor distance of a turned query view (select_turns > 1). "
-    "Default: RecognizerConfig's (0.05).",
+    "Default: RecognizerConfig's (0.1).",
 )
 flags.DEFINE_float(
     "verify_penalty",
@@ -105,6 +105,12 @@ flags.DEFINE_float(
 )
 flags.DEFINE_float(
     "tie_radius", None, "Metres for --tie_margin's alignment. Default: RecognizerConfig's (10)."
+)
+flags.DEFINE_float(
+    "tie_peak_weight",
+    None,
+    "Order the aligned near ties of --tie_margin by tau + this weight x their phase-correlation "
+    "peak; 0: by tau. Default: RecognizerConfig's (5).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")

@@ -76,6 +76,8 @@ TURN_OPTIONS = {
     "tie_margin": "near ties of tau within this margin are broken by structure alignment (0: off, "
     "the paper)",
     "tie_radius": "metres within which --tie-margin's alignment must place a candidate",
+    "tie_peak_weight": "the aligned near ties are ordered by tau + this weight x their "
+    "phase-correlation peak (0: by tau)",
 }
 
 

@@ -7,7 +7,9 @@ high as one 5 m back), so among the candidates whose tau is within ``tie_margin`
 (:func:`structure_image`: the BEV columns holding a voxel above the ground, 128 x 128 cells)
 of the candidate and of each of the query's turned views, the view with the sharpest peak
 giving it (:func:`phase_offsets`); it is the sensor-to-sensor distance when the candidate is
-the same place, whatever the heading.
+the same place, whatever the heading. With ``tie_peak_weight > 0`` the aligned ties are
+ordered by ``tau + tie_peak_weight * peak``: a place seen again lines up with one sharp peak,
+a look-alike street elsewhere (same walls, other details) with a weaker one.
 
 Each database scan keeps its structure image bit-packed (:func:`pack`, 2 KB); a query pays one
 FFT per view and, per near-tied candidate, one FFT and one inverse FFT per view.
@@ -101,11 +103,23 @@ def near_ties(taus: np.ndarray, margin: float, most: int = MAX_TIES) -> np.ndarr
     return near
 
 
-def tie_break(taus: np.ndarray, offsets: np.ndarray, margin: float, radius: float) -> np.ndarray:
+def tie_break(
+    taus: np.ndarray,
+    offsets: np.ndarray,
+    margin: float,
+    radius: float,
+    peaks: np.ndarray | None = None,
+    peak_weight: float = 0.0,
+) -> np.ndarray:
     """``[K]`` order of the candidates: by tau, except that among the near ties
     (:func:`near_ties`) those whose ``offsets`` ``[K]`` (metres; ``inf``: unknown) are below
-    ``radius`` come first (each group by tau); ``nan`` taus last."""
+    ``radius`` come first, ordered by ``tau + peak_weight * peak`` (``peaks`` ``[K]``: their
+    phase-correlation peaks; the rest by tau); ``nan`` taus last."""
     key = np.where(np.isnan(taus), np.inf, -taus)
     order = np.argsort(key, kind="stable")
     aligned = near_ties(taus, margin) & (offsets < radius)
+    if peak_weight > 0 and peaks is not None and aligned.any():
+        fused = np.where(aligned, taus + peak_weight * np.nan_to_num(peaks), -np.inf)
+        first = np.flatnonzero(aligned)[np.argsort(-fused[aligned], kind="stable")]
+        return np.concatenate([first, order[~aligned[order]]])
     return order[np.argsort(~aligned[order], kind="stable")]

@@ -58,7 +58,7 @@ class EvalConfig:
     ``verify_penalty``: subtracted from the tau of a verified view turned across the road;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
-    ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius``: near ties of tau broken by structure alignment (see
+    ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` / ``tie_peak_weight``: near ties of tau broken by structure alignment (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = 0``).
     """
@@ -87,6 +87,7 @@ class EvalConfig:
     select_oblique: bool = RecognizerConfig.select_oblique
     tie_margin: float = RecognizerConfig.tie_margin
     tie_radius: float = RecognizerConfig.tie_radius
+    tie_peak_weight: float = RecognizerConfig.tie_peak_weight
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -423,6 +424,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         select_oblique=config.select_oblique,
         tie_margin=config.tie_margin,
         tie_radius=config.tie_radius,
+        tie_peak_weight=config.tie_peak_weight,
     )
 
 

@@ -75,12 +75,15 @@ class RecognizerConfig:
     oblique views' descriptors also join the selection, ``turn_penalty`` added, as the turned
     ones do (four more descriptors per query); it needs ``describe_turns = 1`` and a
     descriptor config that pools no turns.
-    ``tie_margin`` (``cf``; default 0.05; 0: off, the paper) and ``tie_radius`` (metres, default
+    ``tie_margin`` (``cf``; default 0.1; 0: off, the paper) and ``tie_radius`` (metres, default
     10): among the candidates whose tau is within ``tie_margin`` of the best, those whose
     structure a phase correlation aligns with the query's within ``tie_radius`` come first
-    (:mod:`~c2f_jax.alignment`): tau is nearly flat along a road. ``ranking_scores`` stay the
-    taus, so they need not decrease along the ranking. Each database scan keeps a 2 KB structure
-    image; a query costs a few milliseconds per near tie (at most eight)."""
+    (:mod:`~c2f_jax.alignment`): tau is nearly flat along a road. ``tie_peak_weight`` (default
+    5; 0: by tau): those aligned ties are ordered by ``tau + tie_peak_weight * peak``, the
+    correlation's peak (sharp for a place seen again, weaker for a look-alike street).
+    ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
+    scan keeps a 2 KB structure image; a query costs a few milliseconds per near tie (at most
+    eight)."""
 
     mode: str = "cf"
     k: int = 25
@@ -99,8 +102,9 @@ class RecognizerConfig:
     shifts: tuple[float, ...] = (-4.0, 4.0)
     oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
     select_oblique: bool = True
-    tie_margin: float = 0.05
+    tie_margin: float = 0.1
     tie_radius: float = 10.0
+    tie_peak_weight: float = 5.0
 
     def __post_init__(self):
         for name, unit in (("shifts", "metres"), ("oblique", "degrees")):
@@ -136,10 +140,10 @@ class RecognizerConfig:
         for name in ("turn_penalty", "verify_penalty"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not (self.tie_margin >= 0 and self.tie_radius > 0):
+        if not (self.tie_margin >= 0 and self.tie_radius > 0 and self.tie_peak_weight >= 0):
             raise ValueError(
-                f"tie_margin must be >= 0 and tie_radius > 0, got {self.tie_margin}, "
-                f"{self.tie_radius}"
+                f"tie_margin and tie_peak_weight must be >= 0 and tie_radius > 0, got "
+                f"{self.tie_margin}, {self.tie_peak_weight}, {self.tie_radius}"
             )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
@@ -549,18 +553,21 @@ class PlaceRecognizer:
         structure first (:func:`~c2f_jax.alignment.tie_break`; ``spectra``: the query's)."""
         cfg = self.config
         rows = np.flatnonzero(alignment.near_ties(taus, cfg.tie_margin))
-        offsets = np.full(len(pool), np.inf)
+        offsets, peaks = np.full(len(pool), np.inf), np.full(len(pool), np.nan)
         if len(rows) > 1:
             idx = np.zeros(1 << (len(rows) - 1).bit_length(), np.int32)  # 2, 4 or 8 rows
             idx[: len(rows)] = pool[rows]
             structures = self._store.data["structure"]
-            shift, _ = _timed(
+            shift, peak = _timed(
                 timings, "align", self._align_at, spectra, structures, jnp.asarray(idx)
             )
             shift = np.asarray(shift)[: len(rows)]
             size = structures.shape[-2]
             offsets[rows] = alignment.offset_metres(shift, self.model_config.voxel, size)
-        return alignment.tie_break(taus, offsets, cfg.tie_margin, cfg.tie_radius)
+            peaks[rows] = np.asarray(peak)[: len(rows)]
+        return alignment.tie_break(
+            taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
+        )
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
         """Overlap score of the query views ``feat`` ``[T, h, w, C]`` against database rows

@@ -63,39 +63,60 @@ def test_phase_offsets_measure_the_sensor_distance(turn):
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.3), st.floats(1.0, 20.0))
-def test_tie_break_puts_aligned_near_ties_first(seed, margin, radius):
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(0.0, 0.3),
+    st.floats(1.0, 20.0),
+    st.sampled_from([0.0, 0.5, 5.0]),
+)
+def test_tie_break_puts_aligned_near_ties_first(seed, margin, radius, weight):
+    """The aligned near ties first, by ``tau + weight * peak``; then the rest by tau."""
     rng = np.random.default_rng(seed)
     k = int(rng.integers(1, 12))
     taus = rng.random(k)
     taus[rng.random(k) < 0.2] = np.nan
     offsets = np.where(rng.random(k) < 0.5, rng.uniform(0, 30, k), np.inf)
-    order = alignment.tie_break(taus, offsets, margin, radius)
+    peaks = np.where(np.isfinite(offsets), rng.random(k), np.nan)
+    order = alignment.tie_break(taus, offsets, margin, radius, peaks, weight)
     assert sorted(order.tolist()) == list(range(k))
     near = alignment.near_ties(taus, margin)
     assert near.sum() <= alignment.MAX_TIES
     aligned = near & (offsets < radius)
     n = int(aligned.sum())
     assert aligned[order[:n]].all()
-    for group in (order[:n], order[n:]):
-        t = np.where(np.isnan(taus[group]), -np.inf, taus[group])
-        assert (t[:-1] >= t[1:]).all()
+    fused = taus[order[:n]] + weight * peaks[order[:n]]
+    assert (fused[:-1] >= fused[1:]).all()
+    rest = np.where(np.isnan(taus[order[n:]]), -np.inf, taus[order[n:]])
+    assert (rest[:-1] >= rest[1:]).all()
     if not np.isnan(taus).all():
         best = np.nanargmax(taus)
         assert order[0] == best or aligned[order[0]]
 
 
-def test_the_recognizer_picks_the_aligned_tie():
-    """With every candidate a near tie, the match is the highest-tau candidate whose structure
-    aligns with the query's within ``tie_radius`` (computed here from the scans directly), the
-    ranking holds the same candidates, and its scores are their taus."""
+def test_peak_weight_prefers_the_sharper_alignment():
+    """Two aligned near ties: by tau without a weight, by the sharper peak with one."""
+    taus = np.array([0.60, 0.57, 0.30])
+    offsets = np.array([2.0, 1.0, 1.0])
+    peaks = np.array([0.05, 0.40, np.nan])
+    np.testing.assert_array_equal(alignment.tie_break(taus, offsets, 0.05, 10.0), [0, 1, 2])
+    np.testing.assert_array_equal(
+        alignment.tie_break(taus, offsets, 0.05, 10.0, peaks, 5.0), [1, 0, 2]
+    )
+
+
+@pytest.mark.parametrize("weight", [0.0, 5.0])
+def test_the_recognizer_picks_the_aligned_tie(weight):
+    """With every candidate a near tie, the match is the candidate whose structure aligns with
+    the query's within ``tie_radius`` (computed here from the scans directly) of highest
+    ``tau + weight * peak``, the ranking holds the same candidates, and its scores are their
+    taus."""
     net, params = tiny_network()
     seq = ToySequence()
     scans = [seq[i] for i in range(len(seq))]
     base = RecognizerConfig(
         mode="cf", k=6, num_ranked=6, exclude=10, shifts=(), oblique=(), tie_margin=0.0
     )
-    tied = dataclasses.replace(base, tie_margin=1.0, tie_radius=3.0)
+    tied = dataclasses.replace(base, tie_margin=1.0, tie_radius=3.0, tie_peak_weight=weight)
     results = {}
     for name, cfg in (("plain", base), ("tied", tied)):
         rec = PlaceRecognizer(net, params, cfg)
@@ -119,13 +140,15 @@ def test_the_recognizer_picks_the_aligned_tie():
         )
         taus = plain.taus[: len(cands)]
         near = alignment.near_ties(taus, 1.0)
-        shift, _ = alignment.phase_offsets(
+        shift, peak = alignment.phase_offsets(
             spectra, alignment.pack(jnp.stack([image(c) for c in cands]))
         )
         offsets = alignment.offset_metres(np.asarray(shift), voxel, voxel.shape[0])
         aligned = near & (offsets < 3.0)
         expected = (
-            cands[np.argmax(np.where(aligned, taus, -np.inf))] if aligned.any() else plain.match
+            cands[np.argmax(np.where(aligned, taus + weight * np.asarray(peak), -np.inf))]
+            if aligned.any()
+            else plain.match
         )
         assert tied_r.match == expected
         score = dict(zip(cands.tolist(), taus))[tied_r.match]

@@ -245,6 +245,7 @@ def test_every_recognizer_option_of_an_evaluation_reaches_the_recognizer():
         "select_oblique": False,
         "tie_margin": 0.02,
         "tie_radius": 5.0,
+        "tie_peak_weight": 2.0,
     }
     assert set(changed) <= shared
     got = evaluation.recognizer_config(evaluation.EvalConfig(**changed), num_scans=100)

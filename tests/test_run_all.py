@@ -29,6 +29,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         select_oblique=False,
         tie_margin=0.0,
         tie_radius=10.0,
+        tie_peak_weight=0.0,
         render_workers=1,
         out=tmp_path,
     )
@@ -72,6 +73,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"shifts": (-4.0, 4.0)},
         {"oblique": (45.0,)},
         {"tie_margin": 0.05},
+        {"tie_peak_weight": 5.0},
         {"select_oblique": True},
     ],
 )
