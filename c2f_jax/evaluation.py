@@ -58,7 +58,8 @@ class EvalConfig:
     ``verify_penalty``: subtracted from the tau of a verified view turned across the road;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
-    ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` / ``tie_peak_weight``: near ties of tau broken by structure alignment (see
+    ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
+    ``tie_peak_weight``: near ties of tau broken by structure alignment (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = 0``).
     """

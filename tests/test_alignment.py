@@ -104,6 +104,11 @@ def test_peak_weight_prefers_the_sharper_alignment():
     )
 
 
+def test_a_negative_peak_weight_is_refused():
+    with pytest.raises(ValueError, match="tie_peak_weight"):
+        RecognizerConfig(tie_peak_weight=-1.0)
+
+
 @pytest.mark.parametrize("weight", [0.0, 5.0])
 def test_the_recognizer_picks_the_aligned_tie(weight):
     """With every candidate a near tie, the match is the candidate whose structure aligns with
