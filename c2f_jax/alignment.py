@@ -115,11 +115,9 @@ def tie_break(
     (:func:`near_ties`) those whose ``offsets`` ``[K]`` (metres; ``inf``: unknown) are below
     ``radius`` come first, ordered by ``tau + peak_weight * peak`` (``peaks`` ``[K]``: their
     phase-correlation peaks; the rest by tau); ``nan`` taus last."""
-    key = np.where(np.isnan(taus), np.inf, -taus)
-    order = np.argsort(key, kind="stable")
+    order = np.argsort(np.where(np.isnan(taus), np.inf, -taus), kind="stable")
     aligned = near_ties(taus, margin) & (offsets < radius)
-    if peak_weight > 0 and peaks is not None and aligned.any():
-        fused = np.where(aligned, taus + peak_weight * np.nan_to_num(peaks), -np.inf)
-        first = np.flatnonzero(aligned)[np.argsort(-fused[aligned], kind="stable")]
-        return np.concatenate([first, order[~aligned[order]]])
-    return order[np.argsort(~aligned[order], kind="stable")]
+    fused = taus if peaks is None else taus + peak_weight * np.nan_to_num(peaks)
+    first = np.flatnonzero(aligned)
+    first = first[np.argsort(-fused[first], kind="stable")]
+    return np.concatenate([first, order[~aligned[order]]])
