@@ -42,13 +42,32 @@ def test_smoke_both_stages_and_noop_resume(tmp_path):
     assert recorded["model"]["name"] == "tiny"
     config, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
     assert config == TINY
-    loop.export_best(workdir, tmp_path / "again")
+    loop.export_run(workdir, tmp_path / "again")
     _, again = checkpointing.load_pretrained(str(tmp_path / "again"))
     jax.tree.map(np.testing.assert_array_equal, exported, again)
     # a second run with --workdir alone resumes at the end and trains nothing more
     again = loop.train_and_evaluate(loop.load_recorded_config(workdir), workdir)
     assert again["stage2"]["best_step"] == 2
     assert len(MetricsLog(workdir / "metrics.jsonl").rows()) == len(rows)
+    _export_latest_is_the_last_step_not_the_best(workdir, tmp_path, exported)
+
+
+def _export_latest_is_the_last_step_not_the_best(workdir, tmp_path, best_params):
+    config = loop.load_recorded_config(workdir)
+    template = loop.state_template(config, loop.model_config(config), 2)
+    with checkpointing.Checkpointer(workdir / "stage2") as ckpt:
+        state = ckpt.restore(template)
+        state["params"] = jax.tree.map(lambda x: x + 1.0, state["params"])
+        ckpt.save(3, state, force=True)
+    path = loop.export_run(workdir, tmp_path / "last", which="latest")
+    record = json.loads((path / checkpointing.CONFIG_FILE).read_text())["training"]
+    assert (record["exported"], record["step"], record["best_step"]) == ("latest", 3, 2)
+    _, last = checkpointing.load_pretrained(str(path))
+    assert _changed(best_params, last)
+    _, best = checkpointing.load_pretrained(str(loop.export_run(workdir, tmp_path / "best")))
+    jax.tree.map(np.testing.assert_array_equal, best_params, best)
+    with pytest.raises(ValueError, match="which"):
+        loop.export_run(workdir, tmp_path / "x", which="last")
 
 
 def _changed(a, b) -> bool:

@@ -569,30 +569,39 @@ def _initial_params(config, model: ModelConfig, net: Network) -> dict:
     return params
 
 
-def export_best(
-    workdir: str | Path, target: str | Path | None = None, stage: int | None = None
+def export_run(
+    workdir: str | Path,
+    target: str | Path | None = None,
+    stage: int | None = None,
+    which: str = "best",
 ) -> Path:
-    """Export the best checkpoint of a run (its last stage with one, or ``stage``) as pretrained weights.
+    """Export a run's checkpoint (its last stage with one, or ``stage``) as pretrained weights.
 
-    ``target`` defaults to the run's ``export_dir``. Works while the run is still training.
+    ``which`` is ``"best"`` (the best by validation) or ``"latest"`` (the last saved step, e.g.
+    the end of a decayed schedule). ``target`` defaults to the run's ``export_dir``. Works while
+    the run is still training.
     """
+    if which not in ("best", "latest"):
+        raise ValueError(f"which must be 'best' or 'latest', got {which!r}")
     workdir = Path(workdir).expanduser().resolve()
     config = load_recorded_config(workdir)
     model = model_config(config)
-    stages = [stage] if stage else [3, 2, 1]
-    for s in stages:
+    for s in [stage] if stage else [3, 2, 1]:
         folder = workdir / f"stage{s}"
         if not (folder / "best.json").exists():
             continue
         template = state_template(config, model, s)
         with ckpt_lib.Checkpointer(folder) as ckpt:
             best_step, best_value = ckpt.best()
-            params = ckpt.restore(template, which="best")["params"]
+            step = best_step if which == "best" else ckpt.latest_step()
+            params = ckpt.restore(template, step=step, which=which)["params"]
         out = export_path(str(target)) if target else export_path(config.export_dir)
         if out is None:
             raise ValueError(f"{workdir}: no export target given and the config has no export_dir")
         meta = {
             "stage": s,
+            "exported": which,
+            "step": step,
             "best_step": best_step,
             "best_value": best_value,
             "workdir": str(workdir),
