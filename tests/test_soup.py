@@ -8,7 +8,7 @@ import pytest
 from c2f_jax.config import get_config
 from c2f_jax.model import Network
 from c2f_jax.training import checkpointing
-from c2f_jax.training.soup import average_params, main, soup, soup_checkpoints
+from c2f_jax.training.soup import average_params, graft, main, soup, soup_checkpoints
 
 TINY = get_config("tiny")
 
@@ -79,3 +79,27 @@ def test_soup_checkpoints_round_trip_and_cli(tmp_path, capsys):
     checkpointing.export_pretrained(tmp_path / "s", other_config, b)
     with pytest.raises(ValueError, match="another model config"):
         soup_checkpoints(tmp_path / "x", [tmp_path / "a", tmp_path / "s"])
+
+
+def test_graft_takes_the_donor_network_over_other_encoders_and_cli(tmp_path, capsys):
+    a, b = _two_heads()
+    donor = {**b, "encoder": Network(TINY).init(jax.random.key(3))["encoder"]}
+    grafted = graft(a, donor)
+    jax.tree.map(np.testing.assert_array_equal, grafted["descriptor"], donor["descriptor"])
+    jax.tree.map(np.testing.assert_array_equal, grafted["encoder"], a["encoder"])
+    with pytest.raises(ValueError, match="unknown networks"):
+        graft(a, donor, networks=("decoder",))
+    with pytest.raises(ValueError, match="another structure"):
+        graft(a, {**donor, "descriptor": a["overlap"]})
+    checkpointing.export_pretrained(tmp_path / "a", TINY, a, {"best_step": 1}, "float16")
+    checkpointing.export_pretrained(tmp_path / "d", TINY, donor, {"best_step": 2}, "float16")
+    main([str(tmp_path / "out"), str(tmp_path / "a"), str(tmp_path / "d"), "--graft"])
+    assert "descriptor of" in capsys.readouterr().out
+    _, loaded = checkpointing.load_pretrained(str(tmp_path / "out"))
+    _, la = checkpointing.load_pretrained(str(tmp_path / "a"))
+    _, ld = checkpointing.load_pretrained(str(tmp_path / "d"))
+    jax.tree.map(np.testing.assert_array_equal, loaded, graft(la, ld))
+    record = json.loads((tmp_path / "out" / checkpointing.CONFIG_FILE).read_text())["training"]
+    assert [p["best_step"] for p in record["graft"]["parents"]] == [1, 2]
+    with pytest.raises(SystemExit, match="a base and a donor"):
+        main([str(tmp_path / f) for f in ("x", "a", "d", "a")] + ["--graft"])

@@ -6,6 +6,10 @@ inference cost, unlike an ensemble. The networks not averaged are taken from the
 checkpoint and must be identical in all of them, so a head is never averaged across encoders.
 
     python -m c2f_jax.training.soup OUT DIR_1 DIR_2 [...] [--networks descriptor]
+    python -m c2f_jax.training.soup OUT BASE DONOR --graft   # BASE with DONOR's descriptor
+
+``--graft`` takes ``networks`` from the second checkpoint and the rest from the first, unaveraged:
+a head trained in one run on the encoder and the other heads of another.
 """
 
 from __future__ import annotations
@@ -71,17 +75,37 @@ def soup(params: Sequence[Params], networks: Sequence[str] = ("descriptor",)) ->
     return {**first, **{n: average_params([p[n] for p in params]) for n in networks}}
 
 
+def graft(base: Params, donor: Params, networks: Sequence[str] = ("descriptor",)) -> Params:
+    """``base`` with each of ``networks`` taken from ``donor``; the others may differ.
+
+    Raises ``ValueError`` if a network is unknown or its structure differs between the two.
+    """
+    unknown = sorted(set(networks) - (set(base) & set(donor)))
+    if unknown:
+        raise ValueError(f"graft: unknown networks {unknown}; the checkpoints have {sorted(base)}")
+    for name in networks:
+        if jax.tree.structure(base[name]) != jax.tree.structure(donor[name]):
+            raise ValueError(f"graft: the donor's {name!r} has another structure than the base's")
+    return {**base, **{n: donor[n] for n in networks}}
+
+
 def soup_checkpoints(
     out: str | Path,
     directories: Sequence[str | Path],
     networks: Sequence[str] = ("descriptor",),
     labels: Sequence[str] | None = None,
+    grafted: bool = False,
 ) -> Path:
-    """Average ``networks`` of the exported ``directories`` (same model config) into ``out``;
-    ``labels`` (default: the folders) name them in the exported training record. Refuses an
-    ``out`` that already holds a checkpoint."""
-    if len(directories) < 2:
-        raise ValueError("soup: give at least two checkpoint folders")
+    """Average ``networks`` of the exported ``directories`` (same model config) into ``out``, or,
+    if ``grafted``, take them from the second of two (:func:`graft`). ``labels`` (default: the
+    folders) name them in the exported training record. Refuses an ``out`` that already holds a
+    checkpoint."""
+    if len(directories) < 2 or (grafted and len(directories) != 2):
+        raise ValueError(
+            "soup: give a base and a donor checkpoint folder"
+            if grafted
+            else "soup: give at least two checkpoint folders"
+        )
     if (Path(out) / CONFIG_FILE).exists():
         raise FileExistsError(f"{out}: already holds a checkpoint; write the average elsewhere")
     loaded = [load_checkpoint(str(d)) for d in directories]
@@ -95,13 +119,14 @@ def soup_checkpoints(
     ]
     meta = {
         **parents[0],
-        "soup": {
+        ("graft" if grafted else "soup"): {
             "of": [str(d) for d in (labels or directories)],
             "networks": list(networks),
             "parents": [{k: v for k, v in m.items() if k != "config"} for m in parents],
         },
     }
-    merged = soup([p for _, p in loaded], networks)
+    trees = [p for _, p in loaded]
+    merged = graft(trees[0], trees[1], networks) if grafted else soup(trees, networks)
     return export_pretrained(out, config, merged, meta, dtypes.pop() if len(dtypes) == 1 else None)
 
 
@@ -110,13 +135,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("out", help="folder to write params.npz + model_config.json to")
     parser.add_argument("checkpoints", nargs="+", help="exported folders (or shipped names)")
     parser.add_argument("--networks", nargs="+", default=["descriptor"])
+    parser.add_argument(
+        "--graft", action="store_true", help="take the networks from the second checkpoint"
+    )
     args = parser.parse_args(argv)
     try:
         directories = [_resolve(c) for c in args.checkpoints]
-        path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints)
+        path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints, args.graft)
     except (FileNotFoundError, FileExistsError, ValueError) as err:
         raise SystemExit(f"soup: {err}") from err
-    print(f"{path}: {', '.join(args.networks)} averaged over {len(directories)} checkpoints")
+    nets = ", ".join(args.networks)
+    if args.graft:
+        print(f"{path}: {nets} of {args.checkpoints[1]} on {args.checkpoints[0]}")
+    else:
+        print(f"{path}: {nets} averaged over {len(directories)} checkpoints")
 
 
 def _resolve(name: str) -> Path:
