@@ -107,7 +107,7 @@ def soup_checkpoints(
             else "soup: give at least two checkpoint folders"
         )
     if (Path(out) / CONFIG_FILE).exists():
-        raise FileExistsError(f"{out}: already holds a checkpoint; write the average elsewhere")
+        raise FileExistsError(f"{out}: already holds a checkpoint; write the new one elsewhere")
     loaded = [load_checkpoint(str(d)) for d in directories]
     config = loaded[0][0]
     for d, (other, _) in zip(directories[1:], loaded[1:]):
