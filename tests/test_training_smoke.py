@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -68,6 +69,18 @@ def _export_latest_is_the_last_step_not_the_best(workdir, tmp_path, best_params)
     jax.tree.map(np.testing.assert_array_equal, best_params, best)
     with pytest.raises(ValueError, match="which"):
         loop.export_run(workdir, tmp_path / "x", which="last")
+    # a stage with periodic saves only (killed before its first validation) exports its latest
+    unvalidated = tmp_path / "unvalidated"
+    shutil.copytree(workdir, unvalidated)
+    (unvalidated / "stage2" / "best.json").unlink()
+    shutil.rmtree(unvalidated / "stage2" / "best")
+    path = loop.export_run(unvalidated, tmp_path / "last2", which="latest")
+    record = json.loads((path / checkpointing.CONFIG_FILE).read_text())["training"]
+    assert (record["stage"], record["step"], record["best_step"]) == (2, 3, None)
+    path = loop.export_run(unvalidated, tmp_path / "best1")
+    assert json.loads((path / checkpointing.CONFIG_FILE).read_text())["training"]["stage"] == 1
+    with pytest.raises(FileNotFoundError, match="no stage with a best checkpoint"):
+        loop.export_run(unvalidated, tmp_path / "x", stage=2)
 
 
 def _changed(a, b) -> bool:

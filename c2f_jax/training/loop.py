@@ -588,12 +588,14 @@ def export_run(
     model = model_config(config)
     for s in [stage] if stage else [3, 2, 1]:
         folder = workdir / f"stage{s}"
-        if not (folder / "best.json").exists():
+        if not (folder / ("best.json" if which == "best" else "latest")).exists():
             continue
-        template = state_template(config, model, s)
         with ckpt_lib.Checkpointer(folder) as ckpt:
             best_step, best_value = ckpt.best()
             step = best_step if which == "best" else ckpt.latest_step()
+            if step is None:
+                continue
+            template = state_template(config, model, s)
             params = ckpt.restore(template, step=step, which=which)["params"]
         out = export_path(str(target)) if target else export_path(config.export_dir)
         if out is None:
@@ -610,9 +612,8 @@ def export_run(
         return ckpt_lib.export_pretrained(
             out, model, params, meta, config.get("export_dtype", "float16") or None
         )
-    raise FileNotFoundError(
-        f"{workdir}: no stage with a best checkpoint (stage1/best.json, stage2/best.json)"
-    )
+    where = "best.json" if which == "best" else "latest/<step>"
+    raise FileNotFoundError(f"{workdir}: no stage with a {which} checkpoint (stageN/{where})")
 
 
 def _stage_runner(stage: int):
