@@ -1,0 +1,171 @@
+"""The structure tie-break re-run offline on finished CF runs, over a grid of its settings.
+
+For every revisit query of a run folder (``config.json`` + ``rankings.npz``, as
+``bench/recall_split.py`` and ``evaluate.py`` write them) the phase-correlation peak and offset
+of each of its K verified candidates (:mod:`c2f_jax.alignment`) are computed once, against the
+query's structure views: its four quarter turns and its views voxelized turned by each of
+``--yaws`` degrees (default: the run's ``oblique`` views, as the recognizer uses). The stored
+taus are then re-ranked by :func:`c2f_jax.alignment.tie_break` at every margin x peak weight,
+the pipeline's rule (at most eight near ties aligned). With the default yaws the run's own
+setting must give back the run's stored choice: the table says for how many queries it does.
+
+    python bench/tie_break_grid.py .cache/recall_split/runs/* --margins 0.05 0.1 0.15
+    python bench/tie_break_grid.py .cache/recall_split/runs/06 --yaws $(seq 15 15 345)
+
+Prints, per margin and weight, the queries ranked right (summed over the runs) and the mean
+Recall@1 (%).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from c2f_jax import alignment, metrics
+from c2f_jax.config import VoxelConfig
+from c2f_jax.voxelize import voxelize_scan_shifted
+
+MARGINS = (0.05, 0.1, 0.15)
+WEIGHTS = (0.0, 2.0, 5.0, 10.0)
+
+
+def query_spectra(points: np.ndarray, yaws, voxel: VoxelConfig) -> jax.Array:
+    """``[4 + Y, 2S, S + 1]``: the spectra of a scan's structure image under its four quarter
+    turns and voxelized turned by each of ``yaws`` (degrees), as the recognizer builds them."""
+    moves = np.array([(0.0, 0.0, np.radians(a)) for a in (0.0, *yaws)], np.float32)
+    images = alignment.structure_image(voxelize_scan_shifted(points, moves, voxel), voxel)
+    turned = jnp.stack([jnp.rot90(images[0], t) for t in range(4)])
+    return alignment.view_spectra(jnp.concatenate([turned, images[1:]]))
+
+
+def candidate_alignment(sequence, queries, cands, yaws, voxel: VoxelConfig):
+    """``(offsets [Q, K] m, peaks [Q, K])`` of every query against each of its candidates
+    (``-1``: ``inf`` and ``nan``)."""
+    packed: dict[int, jax.Array] = {}
+
+    def structure(i: int) -> jax.Array:
+        if i not in packed:
+            bev = voxelize_scan_shifted(sequence[i].points, np.zeros((1, 3), np.float32), voxel)
+            packed[i] = alignment.pack(alignment.structure_image(bev, voxel))[0]
+        return packed[i]
+
+    offsets, peaks = np.full(cands.shape, np.inf), np.full(cands.shape, np.nan)
+    for r, q in enumerate(queries):
+        valid = cands[r] >= 0
+        if not valid.any():
+            continue
+        spectra = query_spectra(sequence[int(q)].points, yaws, voxel)
+        rows = jnp.stack([structure(int(j)) for j in cands[r][valid]])
+        shift, peak = alignment.phase_offsets(spectra, rows)
+        offsets[r, valid] = alignment.offset_metres(np.asarray(shift), voxel, rows.shape[-2])
+        peaks[r, valid] = np.asarray(peak)
+    return offsets, peaks
+
+
+def choices(taus, offsets, peaks, margin: float, radius: float, weight: float) -> np.ndarray:
+    """``[Q]`` column ranked first per query by the recognizer's rule: only the near ties (two
+    or more) are aligned, the rest keep ``inf`` offsets."""
+    out = np.zeros(len(taus), int)
+    for r in range(len(taus)):
+        near = alignment.near_ties(taus[r], margin)
+        if near.sum() < 2:
+            near[:] = False
+        off = np.where(near, offsets[r], np.inf)
+        peak = np.where(near, peaks[r], np.nan)
+        out[r] = alignment.tie_break(taus[r], off, margin, radius, peak, weight)[0]
+    return out
+
+
+def load_run(folder: Path, yaws=None):
+    """A run folder's revisit queries: ``dict`` with ``right`` ``[Q, K]``, ``taus``,
+    ``offsets``, ``peaks``, the stored first column ``stored`` ``[Q]`` and the run's
+    ``eval`` settings."""
+    from revisit_kinds import run_sequence
+
+    from c2f_jax.evaluation import EvalConfig, load_model
+
+    sequence, saved = run_sequence(folder)
+    if saved["mode"] != "cf":
+        raise SystemExit(f"{folder}: a {saved['mode']!r} run; the tie-break needs mode 'cf'")
+    net, _ = load_model(EvalConfig(checkpoint=saved["checkpoint"], model=saved["model"]))
+    return run_arrays(folder, sequence, saved, net.config.voxel, yaws)
+
+
+def run_arrays(folder: Path, sequence, saved: dict, voxel: VoxelConfig, yaws=None) -> dict:
+    """:func:`load_run` of a run over ``sequence`` (given, e.g. one not in the registry)."""
+    k = saved["k"]
+    with np.load(folder / "rankings.npz") as f:
+        queries, cands, taus, ranking = (f[n] for n in ("queries", "candidates", "taus", "ranking"))
+    positions = np.asarray(sequence.positions_2d)
+    keep = metrics.revisits(positions, saved["exclude"], saved["radius"])[queries]
+    queries, cands, taus = queries[keep], cands[keep][:, :k], taus[keep][:, :k]
+    taus = np.where(cands >= 0, taus, np.nan)
+    stored = np.argmax(cands == ranking[keep][:, :1], axis=1)
+    yaws = tuple(saved.get("oblique") or ()) if yaws is None else tuple(yaws)
+    offsets, peaks = candidate_alignment(sequence, queries, cands, yaws, voxel)
+    right = metrics.match_correct(positions, queries, cands, saved["radius"])
+    return dict(right=right, taus=taus, offsets=offsets, peaks=peaks, stored=stored, saved=saved)
+
+
+def grid(runs: list[dict], margins, weights) -> dict[tuple[float, float], int]:
+    """Queries ranked right, summed over ``runs``, per ``(margin, weight)`` (the runs' own
+    ``tie_radius``)."""
+    out = {}
+    for margin, weight in itertools.product(margins, weights):
+        out[margin, weight] = 0
+        for run in runs:
+            radius = run["saved"]["tie_radius"]
+            first = choices(run["taus"], run["offsets"], run["peaks"], margin, radius, weight)
+            out[margin, weight] += int(run["right"][np.arange(len(first)), first].sum())
+    return out
+
+
+def reproduced(run: dict) -> int:
+    """How many of a run's queries its own tie-break setting ranks as the run did."""
+    s = run["saved"]
+    first = choices(
+        run["taus"], run["offsets"], run["peaks"], s["tie_margin"], s["tie_radius"],
+        s["tie_peak_weight"],
+    )  # fmt: skip
+    return int((first == run["stored"]).sum())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (mode cf)")
+    parser.add_argument("--margins", nargs="+", type=float, default=list(MARGINS))
+    parser.add_argument("--weights", nargs="+", type=float, default=list(WEIGHTS))
+    parser.add_argument(
+        "--yaws", nargs="*", type=float, default=None, help="degrees; default: the run's oblique"
+    )
+    args = parser.parse_args()
+    runs = []
+    for folder in args.runs:
+        runs.append(load_run(folder, args.yaws))
+        r = runs[-1]
+        print(
+            f"{folder}: {len(r['taus'])} queries, the right place among the candidates for "
+            f"{int(r['right'].any(axis=1).sum())}, ranked right by the run "
+            f"{int(r['right'][np.arange(len(r['stored'])), r['stored']].sum())}; its own setting "
+            f"gives back its choice for {reproduced(r)}",
+            flush=True,
+        )
+    total = sum(len(r["taus"]) for r in runs)
+    counts = grid(runs, args.margins, args.weights)
+    print(f"\nqueries ranked right of {total} (Recall@1 %), margin x peak weight")
+    print("| margin | " + " | ".join(f"weight {w:g}" for w in args.weights) + " |")
+    print("|---" * (len(args.weights) + 1) + "|")
+    for m in args.margins:
+        cells = [f"{counts[m, w]} ({100 * counts[m, w] / total:.1f})" for w in args.weights]
+        print(f"| {m:g} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()

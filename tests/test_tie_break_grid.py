@@ -1,0 +1,65 @@
+"""bench/tie_break_grid.py: the offline tie-break gives back the recognizer's own choices."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from toyseq import ToySequence
+
+from c2f_jax import evaluation
+from c2f_jax.config import get_config
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+import recall_split  # noqa: E402
+import tie_break_grid  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """A CF run of random tiny weights (near-flat taus, so many near ties) with oblique views."""
+    out = tmp_path_factory.mktemp("tie_break")
+    seq = ToySequence()
+    config = evaluation.EvalConfig(
+        checkpoint="random",
+        model="tiny",
+        exclude=10,
+        k=4,
+        verify_turns=4,
+        select_turns=1,
+        shifts=(),
+        oblique=(45.0, 315.0),
+        tie_margin=0.3,
+        tie_peak_weight=5.0,
+        out=str(out),
+        progress=False,
+        plots=False,
+        scan_context=False,
+    )
+    with pytest.warns(UserWarning, match="untrained"):
+        recall_split.sequence_recall(config, sequence=seq, progress=False, run_dir=out / "toy")
+    saved = json.loads((out / "toy" / "config.json").read_text())["eval"]
+    voxel = get_config("tiny").voxel
+    return tie_break_grid.run_arrays(out / "toy", seq, saved, voxel), saved
+
+
+def test_the_runs_own_setting_gives_back_its_choices(toy_run):
+    run, saved = toy_run
+    assert len(run["taus"]) > 5
+    assert tie_break_grid.reproduced(run) == len(run["taus"])
+    ties = [
+        (tie_break_grid.alignment.near_ties(t, saved["tie_margin"]).sum() > 1) for t in run["taus"]
+    ]
+    assert any(ties)  # the tie-break had something to decide
+    own = (saved["tie_margin"], saved["tie_peak_weight"])
+    counts = tie_break_grid.grid([run], [own[0], 0.0], [own[1]])
+    right = run["right"][np.arange(len(run["stored"])), run["stored"]].sum()
+    assert counts[own] == right
+
+
+def test_margin_zero_ranks_by_tau_alone(toy_run):
+    run, _ = toy_run
+    first = tie_break_grid.choices(run["taus"], run["offsets"], run["peaks"], 0.0, 10.0, 5.0)
+    np.testing.assert_array_equal(first, np.nanargmax(run["taus"], axis=1))
