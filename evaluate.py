@@ -68,7 +68,7 @@ flags.DEFINE_float(
     "turn_penalty",
     None,
     "Added to the descriptor distance of a turned query view (select_turns > 1). "
-    "Default: RecognizerConfig's (0.1).",
+    "Default: RecognizerConfig's (0.05).",
 )
 flags.DEFINE_float(
     "verify_penalty",
@@ -101,7 +101,7 @@ flags.DEFINE_float(
     None,
     "cf: among the candidates within this much of the best overlap score, those whose structure "
     "aligns with the query's within --tie_radius metres come first; 0: off (the paper). "
-    "Default: RecognizerConfig's (0.05).",
+    "Default: RecognizerConfig's (0.1).",
 )
 flags.DEFINE_float(
     "tie_radius", None, "Metres for --tie_margin's alignment. Default: RecognizerConfig's (10)."
@@ -111,6 +111,13 @@ flags.DEFINE_float(
     None,
     "Order the aligned near ties of --tie_margin by tau + this weight x their phase-correlation "
     "peak; 0: by tau. Default: RecognizerConfig's (5).",
+)
+flags.DEFINE_list(
+    "align_yaws",
+    None,
+    "Degrees (comma-separated) by which the query is also turned for the tie-break's structure "
+    "views alone (beside its quarter turns and oblique views). Default: RecognizerConfig's "
+    "(none).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
@@ -127,7 +134,7 @@ def main(argv):
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
     given = {name: getattr(_F, name) for name in fields if name in _F}
-    for name, unit in (("shifts", "metres"), ("oblique", "degrees")):
+    for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
         if given.get(name) is not None:
             try:
                 given[name] = tuple(float(s) for s in given[name])

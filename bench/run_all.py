@@ -78,6 +78,8 @@ TURN_OPTIONS = {
     "tie_radius": "metres within which --tie-margin's alignment must place a candidate",
     "tie_peak_weight": "the aligned near ties are ordered by tau + this weight x their "
     "phase-correlation peak (0: by tau)",
+    "align_yaws": "degrees the query is also turned by for the tie-break's structure views alone "
+    "(none: off; write --align-yaws=15,30,60,75)",
 }
 
 

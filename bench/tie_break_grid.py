@@ -4,7 +4,8 @@ For every revisit query of a run folder (``config.json`` + ``rankings.npz``, as
 ``bench/recall_split.py`` and ``evaluate.py`` write them) the phase-correlation peak and offset
 of each of its K verified candidates (:mod:`c2f_jax.alignment`) are computed once, against the
 query's structure views: its four quarter turns and its views voxelized turned by each of
-``--yaws`` degrees (default: the run's ``oblique`` views, as the recognizer uses). The stored
+``--yaws`` degrees (default: the run's ``oblique`` and ``align_yaws``, as the recognizer
+uses them). The stored
 taus are then re-ranked by :func:`c2f_jax.alignment.tie_break` at every margin x peak weight,
 the pipeline's rule (at most eight near ties aligned). With the default yaws the run's own
 setting must give back the run's stored choice: the table says for how many queries it does.
@@ -106,10 +107,14 @@ def run_arrays(folder: Path, sequence, saved: dict, voxel: VoxelConfig, yaws=Non
     queries, cands, taus = queries[keep], cands[keep][:, :k], taus[keep][:, :k]
     taus = np.where(cands >= 0, taus, np.nan)
     stored = np.argmax(cands == ranking[keep][:, :1], axis=1)
-    yaws = tuple(saved.get("oblique") or ()) if yaws is None else tuple(yaws)
+    own = (*(saved.get("oblique") or ()), *(saved.get("align_yaws") or ()))
+    yaws = own if yaws is None else tuple(yaws)
     offsets, peaks = candidate_alignment(sequence, queries, cands, yaws, voxel)
     right = metrics.match_correct(positions, queries, cands, saved["radius"])
-    return dict(right=right, taus=taus, offsets=offsets, peaks=peaks, stored=stored, saved=saved)
+    return dict(
+        right=right, taus=taus, offsets=offsets, peaks=peaks, stored=stored, saved=saved,
+        own_views=tuple(yaws) == tuple(own),
+    )  # fmt: skip
 
 
 def grid(runs: list[dict], margins, weights) -> dict[tuple[float, float], int]:
@@ -150,11 +155,15 @@ def main() -> None:
     for folder in args.runs:
         runs.append(load_run(folder, args.yaws))
         r = runs[-1]
+        check = (
+            f"; its own setting gives back its choice for {reproduced(r)}"
+            if r["own_views"]
+            else " (other views than the run's)"
+        )
         print(
             f"{folder}: {len(r['taus'])} queries, the right place among the candidates for "
             f"{int(r['right'].any(axis=1).sum())}, ranked right by the run "
-            f"{int(r['right'][np.arange(len(r['stored'])), r['stored']].sum())}; its own setting "
-            f"gives back its choice for {reproduced(r)}",
+            f"{int(r['right'][np.arange(len(r['stored'])), r['stored']].sum())}{check}",
             flush=True,
         )
     total = sum(len(r["taus"]) for r in runs)

@@ -59,7 +59,7 @@ class EvalConfig:
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
-    ``tie_peak_weight``: near ties of tau broken by structure alignment (see
+    ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = 0``).
     """
@@ -89,6 +89,7 @@ class EvalConfig:
     tie_margin: float = RecognizerConfig.tie_margin
     tie_radius: float = RecognizerConfig.tie_radius
     tie_peak_weight: float = RecognizerConfig.tie_peak_weight
+    align_yaws: tuple[float, ...] = RecognizerConfig.align_yaws
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -426,6 +427,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         tie_margin=config.tie_margin,
         tie_radius=config.tie_radius,
         tie_peak_weight=config.tie_peak_weight,
+        align_yaws=config.align_yaws,
     )
 
 

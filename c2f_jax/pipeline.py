@@ -81,7 +81,10 @@ class RecognizerConfig:
     (:mod:`~c2f_jax.alignment`): tau is nearly flat along a road. ``tie_peak_weight`` (default
     5; 0: by tau): those aligned ties are ordered by ``tau + tie_peak_weight * peak``, the
     correlation's peak (sharp for a place seen again, weaker for a look-alike street).
-    ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
+    ``align_yaws`` (degrees, default ``()``): more query views for the tie-break alone, the
+    query voxelized turned by each angle (beside its quarter turns and oblique views), so the
+    peak of a place seen at a heading between those is measured near its own; each costs one
+    voxelization and, per near tie, one inverse FFT. ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
     scan keeps a 2 KB structure image; a query costs a few milliseconds per near tie (at most
     eight)."""
 
@@ -105,9 +108,10 @@ class RecognizerConfig:
     tie_margin: float = 0.1
     tie_radius: float = 10.0
     tie_peak_weight: float = 5.0
+    align_yaws: tuple[float, ...] = ()
 
     def __post_init__(self):
-        for name, unit in (("shifts", "metres"), ("oblique", "degrees")):
+        for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
             given = getattr(self, name)
             values = tuple(float(v) for v in np.atleast_1d(np.asarray(given, np.float64)))
             if not all(np.isfinite(values)):
@@ -344,9 +348,11 @@ class PlaceRecognizer:
         self._turns = max(self._insert_turns, config.verify_turns, config.select_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
-        # view 0 unmoved, the shifted sensor positions, the oblique turns: one voxelize call
+        # view 0 unmoved, the shifted sensor positions, the oblique turns (, the tie-break's
+        # turns): one voxelize call
         moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in config.shifts]
-        moves += [(0.0, 0.0, np.radians(a)) for a in config.oblique]
+        align_yaws = config.align_yaws if config.aligns else ()
+        moves += [(0.0, 0.0, np.radians(a)) for a in (*config.oblique, *align_yaws)]
         self._offsets = np.array(moves, np.float32)
         penalty = np.zeros(config.select_turns + len(config.shifts), np.float32)
         penalty[1 : config.select_turns] = config.turn_penalty
@@ -385,9 +391,9 @@ class PlaceRecognizer:
         return self._embed_bev(self._voxelize(scan, timings)[0], timings, turns)
 
     def _voxelize(self, scan, timings: dict[str, float], shifted: bool = False):
-        """``[1 + S + O, X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
+        """``[1 + S + O (+ A), X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
         ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts`` and turned
-        by each of ``config.oblique``."""
+        by each of ``config.oblique`` (and, when aligning, of ``config.align_yaws``)."""
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
         voxel = self.model_config.voxel
@@ -460,11 +466,11 @@ class PlaceRecognizer:
         bevs = self._voxelize(scan, timings, shifted=True)
         views, keys = self._embed(bevs[0], timings, structure=False)
         spectra = None
+        turned_from = 1 + len(self.config.shifts)
         if self.config.aligns:
-            oblique = bevs[1 + len(self.config.shifts) :]
-            structure = jnp.concatenate([bevs[:1], oblique])
+            structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # oblique, align_yaws
             keys["structure"], spectra = _timed(timings, "align", self._structure_views, structure)
-        extra = self._encode_shifted(bevs[1:], timings)
+        extra = self._encode_shifted(bevs[1 : turned_from + len(self.config.oblique)], timings)
         moved = extra if self.config.selects_oblique else extra[: len(self.config.shifts)]
         probed = self._with_probe(views, moved, keys, timings)
         if spectra is not None:

@@ -483,3 +483,30 @@ def test_verify_penalty_discounts_only_the_views_across_the_road(penalty):
         want = np.maximum(got["along"].taus, got["all"].taus - penalty)
         np.testing.assert_allclose(got["penalised"].taus, want, atol=1e-5)
     assert across_won  # a view across scores higher somewhere: not vacuous
+
+
+def test_align_yaws_add_tie_break_views_only():
+    """The query is database scan 3 with its points turned +30 degrees: a tie-break view turned
+    by 30 degrees sees scan 3's own structure, so its peak against scan 3 is far sharper than
+    with the quarter turns alone; the candidates and taus do not change."""
+    from c2f_jax import alignment
+
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    a = np.radians(30.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
+    cfg = RecognizerConfig(mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), oblique=())
+    peaks, results = {}, {}
+    for yaws in ((), (30.0,)):
+        rec = PlaceRecognizer(net, params, dataclasses.replace(cfg, align_yaws=yaws))
+        for cloud in clouds:
+            rec.add(cloud)
+        results[yaws] = rec.query(turned)
+        spectra = rec._embed_query(turned, {})[3]["structure_views"]
+        assert spectra.shape[0] == 4 + len(yaws)
+        structure = rec._store.data["structure"][3:4]
+        peaks[yaws] = float(alignment.phase_offsets(spectra, structure)[1][0])
+    np.testing.assert_array_equal(results[()].candidates, results[(30.0,)].candidates)
+    np.testing.assert_allclose(results[()].taus, results[(30.0,)].taus, atol=1e-6)
+    assert peaks[(30.0,)] > 0.5 > 2 * peaks[()]

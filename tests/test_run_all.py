@@ -30,6 +30,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         tie_margin=0.0,
         tie_radius=10.0,
         tie_peak_weight=0.0,
+        align_yaws=(),
         render_workers=1,
         out=tmp_path,
     )
