@@ -116,8 +116,8 @@ flags.DEFINE_list(
     "align_yaws",
     None,
     "Degrees (comma-separated) by which the query is also turned for the tie-break's structure "
-    "views alone (beside its quarter turns and oblique views). Default: RecognizerConfig's "
-    "(none).",
+    "views alone (beside its quarter turns and oblique views); empty: none. Default: "
+    "RecognizerConfig's (every 15 degrees that is not a multiple of 45).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")

@@ -1,7 +1,8 @@
 """What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
-default views and tie-break, with the narrower tie-break by tau of the thirteenth to
-twenty-sixth sessions, without the tie-break, without the oblique views, and with the query as
-it is (the paper), in one run.
+default views and tie-break (its structure views every 15 degrees), with those views at the
+quarter turns and oblique views only (``align_yaws=()``, before the twenty-ninth session), with
+the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, without the
+tie-break, without the oblique views, and with the query as it is (the paper), in one run.
 
     python bench/query_views.py                       # shipped weights, simulated 07
     python bench/query_views.py --database 200 --queries 40
@@ -24,6 +25,7 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 SETTINGS = {
     "defaults": {},
+    "tie-break views at the quarter turns and oblique views only (before)": {"align_yaws": ()},
     "tie-break by tau, margin 0.05 (before)": {"tie_margin": 0.05, "tie_peak_weight": 0.0},
     "no structure tie-break": {"tie_margin": 0.0},
     "no oblique views": {"oblique": ()},

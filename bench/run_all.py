@@ -79,7 +79,7 @@ TURN_OPTIONS = {
     "tie_peak_weight": "the aligned near ties are ordered by tau + this weight x their "
     "phase-correlation peak (0: by tau)",
     "align_yaws": "degrees the query is also turned by for the tie-break's structure views alone "
-    "(none: off; write --align-yaws=15,30,60,75)",
+    "(default: every 15 deg that is not a multiple of 45; none: off; write --align-yaws=none)",
 }
 
 

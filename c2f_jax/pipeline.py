@@ -29,6 +29,8 @@ from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 MODES = ("ad", "cf", "exhaustive")
 STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "prepare")
 
+ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 headings between views
+
 
 @dataclass(frozen=True)
 class RecognizerConfig:
@@ -81,10 +83,12 @@ class RecognizerConfig:
     (:mod:`~c2f_jax.alignment`): tau is nearly flat along a road. ``tie_peak_weight`` (default
     5; 0: by tau): those aligned ties are ordered by ``tau + tie_peak_weight * peak``, the
     correlation's peak (sharp for a place seen again, weaker for a look-alike street).
-    ``align_yaws`` (degrees, default ``()``): more query views for the tie-break alone, the
-    query voxelized turned by each angle (beside its quarter turns and oblique views), so the
-    peak of a place seen at a heading between those is measured near its own; each costs one
-    voxelization and, per near tie, one inverse FFT. ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
+    ``align_yaws`` (degrees, default :data:`ALIGN_YAWS`, every 15 degrees that is not a
+    multiple of 45, since the twenty-ninth session; ``()``: the twenty-seventh's): more query
+    views for the tie-break alone, the query voxelized turned by each angle (beside its quarter
+    turns and oblique views), so the peak of a place seen at a heading between those is
+    measured near its own; each costs one voxelization and, per near tie, one inverse FFT.
+    ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
     scan keeps a 2 KB structure image; a query costs a few milliseconds per near tie (at most
     eight)."""
 
@@ -108,7 +112,7 @@ class RecognizerConfig:
     tie_margin: float = 0.1
     tie_radius: float = 10.0
     tie_peak_weight: float = 5.0
-    align_yaws: tuple[float, ...] = ()
+    align_yaws: tuple[float, ...] = ALIGN_YAWS
 
     def __post_init__(self):
         for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
