@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toyseq import ToySequence, tiny_network
+from toyseq import ToySequence, tiny_network, toy_eval_config
 
 from c2f_jax import evaluation, metrics
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
@@ -19,15 +19,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def toy_config(tmp_path, **changes):
-    base = dict(
-        checkpoint="random",
-        model="tiny",
-        exclude=10,
-        k=4,
-        out=str(tmp_path / "results"),
-        progress=False,
-    )
-    return evaluation.EvalConfig(**{**base, **changes})
+    return toy_eval_config(tmp_path / "results", **changes)
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toyseq import ToySequence, tiny_network
+from toyseq import ToySequence, tiny_network, toy_eval_config
 
 from c2f_jax import evaluation, metrics
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
@@ -47,17 +47,7 @@ def test_searching_only_revisits_keeps_their_results():
 
 def test_recall_equals_the_full_evaluation(tmp_path):
     seq = ToySequence()
-    config = evaluation.EvalConfig(
-        checkpoint="random",
-        model="tiny",
-        exclude=10,
-        k=4,
-        out=str(tmp_path),
-        progress=False,
-        plots=False,
-        scan_context=False,
-        **TURNED,
-    )
+    config = toy_eval_config(tmp_path, plots=False, scan_context=False, **TURNED)
     with pytest.warns(UserWarning, match="untrained"):
         folder, full = evaluation.evaluate(config, sequence=seq)
         fast = recall_split.sequence_recall(

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toyseq import ToySequence
+from toyseq import ToySequence, toy_eval_config
 
-from c2f_jax import evaluation
 from c2f_jax.config import get_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,19 +21,14 @@ def toy_run(tmp_path_factory):
     """A CF run of random tiny weights (near-flat taus, so many near ties) with oblique views."""
     out = tmp_path_factory.mktemp("tie_break")
     seq = ToySequence()
-    config = evaluation.EvalConfig(
-        checkpoint="random",
-        model="tiny",
-        exclude=10,
-        k=4,
+    config = toy_eval_config(
+        out,
         verify_turns=4,
         select_turns=1,
         shifts=(),
         oblique=(45.0, 315.0),
         tie_margin=0.3,
         tie_peak_weight=5.0,
-        out=str(out),
-        progress=False,
         plots=False,
         scan_context=False,
     )

@@ -64,3 +64,11 @@ class ToySequence:
         points = local[np.linalg.norm(local[:, :2], axis=1) < self.reach]
         pose = None if self.poses is None else self.poses[i]
         return Scan(points, None, float(self.timestamps[i]), pose, i, f"{self.name}[{i}]")
+
+
+def toy_eval_config(out, **changes):
+    """An ``EvalConfig`` of random tiny weights for toy runs, writing to ``out``."""
+    from c2f_jax.evaluation import EvalConfig
+
+    base = dict(checkpoint="random", model="tiny", exclude=10, k=4, out=str(out), progress=False)
+    return EvalConfig(**{**base, **changes})
