@@ -26,7 +26,11 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 SETTINGS = {
     "defaults": {},
     "tie-break views at the quarter turns and oblique views only (before)": {"align_yaws": ()},
-    "tie-break by tau, margin 0.05 (before)": {"tie_margin": 0.05, "tie_peak_weight": 0.0},
+    "tie-break by tau, margin 0.05 (before)": {
+        "tie_margin": 0.05,
+        "tie_peak_weight": 0.0,
+        "align_yaws": (),
+    },
     "no structure tie-break": {"tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
     "the paper (one view)": {
