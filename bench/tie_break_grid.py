@@ -40,8 +40,7 @@ def query_spectra(points: np.ndarray, yaws, voxel: VoxelConfig) -> jax.Array:
     turns and voxelized turned by each of ``yaws`` (degrees), as the recognizer builds them."""
     moves = np.array([(0.0, 0.0, np.radians(a)) for a in (0.0, *yaws)], np.float32)
     images = alignment.structure_image(voxelize_scan_shifted(points, moves, voxel), voxel)
-    turned = jnp.stack([jnp.rot90(images[0], t) for t in range(4)])
-    return alignment.view_spectra(jnp.concatenate([turned, images[1:]]))
+    return alignment.view_spectra(alignment.query_views(images))
 
 
 def candidate_alignment(sequence, queries, cands, yaws, voxel: VoxelConfig):
@@ -69,17 +68,10 @@ def candidate_alignment(sequence, queries, cands, yaws, voxel: VoxelConfig):
 
 
 def choices(taus, offsets, peaks, margin: float, radius: float, weight: float) -> np.ndarray:
-    """``[Q]`` column ranked first per query by the recognizer's rule: only the near ties (two
-    or more) are aligned, the rest keep ``inf`` offsets."""
-    out = np.zeros(len(taus), int)
-    for r in range(len(taus)):
-        near = alignment.near_ties(taus[r], margin)
-        if near.sum() < 2:
-            near[:] = False
-        off = np.where(near, offsets[r], np.inf)
-        peak = np.where(near, peaks[r], np.nan)
-        out[r] = alignment.tie_break(taus[r], off, margin, radius, peak, weight)[0]
-    return out
+    """``[Q]`` column ranked first per query by the recognizer's rule (:func:`alignment.tie_break`
+    reads the offsets and peaks of the near ties only)."""
+    rows = zip(taus, offsets, peaks)
+    return np.array([alignment.tie_break(t, o, margin, radius, p, weight)[0] for t, o, p in rows])
 
 
 def load_run(folder: Path, yaws=None):

@@ -54,6 +54,13 @@ def unpack(packed: jax.Array, size: int = STRUCTURE_SIZE) -> jax.Array:
     return jnp.unpackbits(packed, axis=-1, count=size).astype(bool)
 
 
+def query_views(images: jax.Array) -> jax.Array:
+    """``[1 + V, S, S]`` -> ``[4 + V, S, S]``: every quarter turn of the query's own structure
+    image ``images[0]``, then its other views ``images[1:]`` (voxelized turned)."""
+    turned = jnp.stack([jnp.rot90(images[0], t) for t in range(4)])
+    return jnp.concatenate([turned, images[1:]])
+
+
 def _padded(image: jax.Array) -> tuple[int, int]:
     return 2 * image.shape[-2], 2 * image.shape[-1]
 

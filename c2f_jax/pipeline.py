@@ -292,9 +292,7 @@ def _kernels(network):
         """``(packed structure of bevs[0], spectra of it under every quarter turn and of
         bevs[1:])``: the query's database key and its views for the tie-break, one pass."""
         images = alignment.structure_image(bevs, network.config.voxel)
-        turned = jnp.stack([jnp.rot90(images[0], t) for t in range(4)])
-        spectra = alignment.view_spectra(jnp.concatenate([turned, images[1:]]))
-        return alignment.pack(images[0]), spectra
+        return alignment.pack(images[0]), alignment.view_spectra(alignment.query_views(images))
 
     @jax.jit
     def align_at(spectra, structures, idx):
