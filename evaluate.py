@@ -119,6 +119,12 @@ flags.DEFINE_list(
     "views alone (beside its quarter turns and oblique views); empty: none. Default: "
     "RecognizerConfig's (every 15 degrees that is not a multiple of 45).",
 )
+flags.DEFINE_float(
+    "context_weight",
+    None,
+    "cf: rank the verified candidates by tau minus this weight x their Scan Context distance to "
+    "the query; 0: by tau alone (the paper). Default: RecognizerConfig's (0).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

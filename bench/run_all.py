@@ -80,6 +80,8 @@ TURN_OPTIONS = {
     "phase-correlation peak (0: by tau)",
     "align_yaws": "degrees the query is also turned by for the tie-break's structure views alone "
     "(default: every 15 deg that is not a multiple of 45; none: off; write --align-yaws=none)",
+    "context_weight": "rank the verified candidates by tau minus this weight x their Scan Context "
+    "distance to the query (0: by tau, the paper)",
 }
 
 

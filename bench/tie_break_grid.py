@@ -5,10 +5,11 @@ For every revisit query of a run folder (``config.json`` + ``rankings.npz``, as
 of each of its K verified candidates (:mod:`c2f_jax.alignment`) are computed once, against the
 query's structure views: its four quarter turns and its views voxelized turned by each of
 ``--yaws`` degrees (default: the run's ``oblique`` and ``align_yaws``, as the recognizer
-uses them). The stored
-taus are then re-ranked by :func:`c2f_jax.alignment.tie_break` at every margin x peak weight,
-the pipeline's rule (at most eight near ties aligned). With the default yaws the run's own
-setting must give back the run's stored choice: the table says for how many queries it does.
+uses them). The stored taus (minus the run's weighted Scan Context distances, with
+``context_weight``) are then re-ranked by :func:`c2f_jax.alignment.tie_break` at every margin x
+peak weight, the pipeline's rule (at most eight near ties aligned). With the default yaws the
+run's own setting must give back the run's stored choice: the table says for how many queries it
+does.
 
     python bench/tie_break_grid.py .cache/recall_split/runs/* --margins 0.05 0.1 0.15
     python bench/tie_break_grid.py .cache/recall_split/runs/06 --yaws $(seq 15 15 345)
@@ -74,10 +75,12 @@ def choices(taus, offsets, peaks, margin: float, radius: float, weight: float) -
     return np.array([alignment.tie_break(t, o, margin, radius, p, weight)[0] for t, o, p in rows])
 
 
-def load_run(folder: Path, yaws=None):
-    """A run folder's revisit queries: ``dict`` with ``right`` ``[Q, K]``, ``taus``,
-    ``offsets``, ``peaks``, the stored first column ``stored`` ``[Q]`` and the run's
-    ``eval`` settings."""
+def load_run(folder: Path, yaws=None, context: bool = False):
+    """A run folder's revisit queries: ``dict`` with ``queries`` ``[Q]``, ``cands``, ``right``
+    ``[Q, K]``, ``taus``,
+    ``context`` (Scan Context distances; zeros unless the run stored them or ``context``),
+    ``offsets``, ``peaks``, the stored first column ``stored`` ``[Q]`` and the run's ``eval``
+    settings."""
     from revisit_kinds import run_sequence
 
     from c2f_jax.evaluation import EvalConfig, load_model
@@ -86,39 +89,80 @@ def load_run(folder: Path, yaws=None):
     if saved["mode"] != "cf":
         raise SystemExit(f"{folder}: a {saved['mode']!r} run; the tie-break needs mode 'cf'")
     net, _ = load_model(EvalConfig(checkpoint=saved["checkpoint"], model=saved["model"]))
-    return run_arrays(folder, sequence, saved, net.config.voxel, yaws)
+    return run_arrays(folder, sequence, saved, net.config.voxel, yaws, context)
 
 
-def run_arrays(folder: Path, sequence, saved: dict, voxel: VoxelConfig, yaws=None) -> dict:
+def context_distances(sequence, queries, cands) -> np.ndarray:
+    """``[Q, K]`` Scan Context distance of every query to each of its candidates (``-1``:
+    ``nan``), as the recognizer's ``context_weight`` computes them."""
+    from c2f_jax.baselines import scan_context
+
+    contexts: dict[int, np.ndarray] = {}
+
+    def of(i: int) -> np.ndarray:
+        if i not in contexts:
+            contexts[i] = scan_context.scan_context(sequence[i].points)
+        return contexts[i]
+
+    out = np.full(cands.shape, np.nan)
+    for r, q in enumerate(queries):
+        valid = cands[r] >= 0
+        if valid.any():
+            rows = np.stack([of(int(j)) for j in cands[r][valid]])
+            out[r, valid] = scan_context.column_shift_distance(of(int(q)), rows)[0]
+    return out
+
+
+def run_arrays(
+    folder: Path, sequence, saved: dict, voxel: VoxelConfig, yaws=None, context: bool = False
+) -> dict:
     """:func:`load_run` of a run over ``sequence`` (given, e.g. one not in the registry)."""
     k = saved["k"]
     with np.load(folder / "rankings.npz") as f:
         queries, cands, taus, ranking = (f[n] for n in ("queries", "candidates", "taus", "ranking"))
+        stored_context = f.get("context_distances")
     positions = np.asarray(sequence.positions_2d)
     keep = metrics.revisits(positions, saved["exclude"], saved["radius"])[queries]
     queries, cands, taus = queries[keep], cands[keep][:, :k], taus[keep][:, :k]
     taus = np.where(cands >= 0, taus, np.nan)
+    if stored_context is not None:
+        distances = stored_context[keep][:, :k]
+    elif context:
+        distances = context_distances(sequence, queries, cands)
+    else:
+        distances = np.zeros_like(taus)
     stored = np.argmax(cands == ranking[keep][:, :1], axis=1)
     own = (*(saved.get("oblique") or ()), *(saved.get("align_yaws") or ()))
     yaws = own if yaws is None else tuple(yaws)
     offsets, peaks = candidate_alignment(sequence, queries, cands, yaws, voxel)
     right = metrics.match_correct(positions, queries, cands, saved["radius"])
     return dict(
-        right=right, taus=taus, offsets=offsets, peaks=peaks, stored=stored, saved=saved,
-        own_views=tuple(yaws) == tuple(own),
+        right=right, queries=queries, cands=cands, taus=taus, context=distances, offsets=offsets, peaks=peaks, stored=stored,
+        saved=saved, own_views=tuple(yaws) == tuple(own),
     )  # fmt: skip
 
 
-def grid(runs: list[dict], margins, weights) -> dict[tuple[float, float], int]:
-    """Queries ranked right, summed over ``runs``, per ``(margin, weight)`` (the runs' own
-    ``tie_radius``)."""
+def scores(run: dict, context_weight: float | None = None) -> np.ndarray:
+    """``[Q, K]`` what ranks: tau minus ``context_weight`` (default: the run's) x the Scan
+    Context distance."""
+    weight = run["saved"].get("context_weight", 0.0) if context_weight is None else context_weight
+    return run["taus"] - weight * run["context"] if weight else run["taus"]
+
+
+def grid(
+    runs: list[dict], margins, weights, context_weights=(None,)
+) -> dict[tuple[float, float, float | None], int]:
+    """Queries ranked right, summed over ``runs``, per ``(margin, weight, context weight)`` (the
+    runs' own ``tie_radius``; context weight ``None``: each run's own)."""
     out = {}
-    for margin, weight in itertools.product(margins, weights):
-        out[margin, weight] = 0
+    for margin, weight, fused in itertools.product(margins, weights, context_weights):
+        key = (margin, weight, fused)
+        out[key] = 0
         for run in runs:
             radius = run["saved"]["tie_radius"]
-            first = choices(run["taus"], run["offsets"], run["peaks"], margin, radius, weight)
-            out[margin, weight] += int(run["right"][np.arange(len(first)), first].sum())
+            taus = scores(run, fused)
+            first = choices(taus, run["offsets"], run["peaks"], margin, radius, weight)
+            out[key] += int(run["right"][np.arange(len(first)), first].sum())
     return out
 
 
@@ -126,7 +170,7 @@ def reproduced(run: dict) -> int:
     """How many of a run's queries its own tie-break setting ranks as the run did."""
     s = run["saved"]
     first = choices(
-        run["taus"], run["offsets"], run["peaks"], s["tie_margin"], s["tie_radius"],
+        scores(run), run["offsets"], run["peaks"], s["tie_margin"], s["tie_radius"],
         s["tie_peak_weight"],
     )  # fmt: skip
     return int((first == run["stored"]).sum())
@@ -142,10 +186,19 @@ def main() -> None:
     parser.add_argument(
         "--yaws", nargs="*", type=float, default=None, help="degrees; default: the run's oblique"
     )
+    parser.add_argument(
+        "--context-weights",
+        nargs="+",
+        type=float,
+        default=None,
+        help="also grid context_weight (tau minus this x the Scan Context distance; computed "
+        "from the scans unless the run stored them); default: each run's own",
+    )
     args = parser.parse_args()
+    fused = args.context_weights is not None
     runs = []
     for folder in args.runs:
-        runs.append(load_run(folder, args.yaws))
+        runs.append(load_run(folder, args.yaws, context=fused))
         r = runs[-1]
         check = (
             f"; its own setting gives back its choice for {reproduced(r)}"
@@ -159,13 +212,19 @@ def main() -> None:
             flush=True,
         )
     total = sum(len(r["taus"]) for r in runs)
-    counts = grid(runs, args.margins, args.weights)
-    print(f"\nqueries ranked right of {total} (Recall@1 %), margin x peak weight")
-    print("| margin | " + " | ".join(f"weight {w:g}" for w in args.weights) + " |")
-    print("|---" * (len(args.weights) + 1) + "|")
-    for m in args.margins:
-        cells = [f"{counts[m, w]} ({100 * counts[m, w] / total:.1f})" for w in args.weights]
-        print(f"| {m:g} | " + " | ".join(cells) + " |")
+    context_weights = args.context_weights if fused else [None]
+    counts = grid(runs, args.margins, args.weights, context_weights)
+    for c in context_weights:
+        own = "each run's own" if c is None else f"{c:g}"
+        print(f"\nqueries ranked right of {total} (Recall@1 %), margin x peak weight, "
+              f"context weight {own}")  # fmt: skip
+        print("| margin | " + " | ".join(f"weight {w:g}" for w in args.weights) + " |")
+        print("|---" * (len(args.weights) + 1) + "|")
+        for m in args.margins:
+            cells = [
+                f"{counts[m, w, c]} ({100 * counts[m, w, c] / total:.1f})" for w in args.weights
+            ]
+            print(f"| {m:g} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -59,9 +59,10 @@ class EvalConfig:
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
-    ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment (see
+    ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment;
+    ``context_weight``: tau minus this times the Scan Context distance ranks (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
-    shifts or oblique views and ``tie_margin = 0``).
+    shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
 
     dataset: str = "sim"
@@ -90,6 +91,7 @@ class EvalConfig:
     tie_radius: float = RecognizerConfig.tie_radius
     tie_peak_weight: float = RecognizerConfig.tie_peak_weight
     align_yaws: tuple[float, ...] = RecognizerConfig.align_yaws
+    context_weight: float = RecognizerConfig.context_weight
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -121,7 +123,8 @@ class RunRecord:
         return [r for r in self.results if r.num_database > 0]
 
     def stacked(self) -> dict[str, np.ndarray]:
-        """``queries [Q]``, ``candidates/distances/taus/ranking/ranking_scores [Q, R]``, ``accepted [Q]``."""
+        """``queries [Q]``, ``candidates/distances/taus/ranking/ranking_scores [Q, R]``, ``accepted [Q]``
+        (and ``context_distances [Q, R]`` when the recognizer fused Scan Context)."""
         rs = self.answered
         out = {"queries": np.asarray([r.index for r in rs], np.int64)}
         for key in ("candidates", "distances", "taus", "ranking", "ranking_scores"):
@@ -129,6 +132,8 @@ class RunRecord:
             dtype = np.int64 if key in ("candidates", "ranking") else np.float64
             out[key] = np.asarray([getattr(r, key) for r in rs], dtype).reshape(len(rs), width)
         out["accepted"] = np.asarray([r.accepted for r in rs], bool)
+        if rs and all(r.context_distances is not None for r in rs):
+            out["context_distances"] = np.stack([r.context_distances for r in rs])
         return out
 
 
@@ -215,6 +220,7 @@ RUNTIME_LABELS = {
     "select": "Affinity-based candidate selection",
     "verify": "Pairwise overlap estimation (per query)",
     "align": "Structure alignment of near ties (per query)",
+    "context": "Scan Context of the query + its K distances (fused)",
     "prepare": "Overlap entry of the new scan (database side)",
 }
 
@@ -428,6 +434,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         tie_radius=config.tie_radius,
         tie_peak_weight=config.tie_peak_weight,
         align_yaws=config.align_yaws,
+        context_weight=config.context_weight,
     )
 
 

@@ -21,13 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from c2f_jax import alignment
+from c2f_jax.baselines import scan_context
 from c2f_jax.compact import FORMATS as STORAGE_FORMATS
 from c2f_jax.compact import compress
 from c2f_jax.config import TURNS
 from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
 MODES = ("ad", "cf", "exhaustive")
-STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "prepare")
+STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "context", "prepare")
 
 ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 headings between views
 
@@ -90,7 +91,13 @@ class RecognizerConfig:
     measured near its own; each costs one voxelization and, per near tie, one inverse FFT.
     ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
     scan keeps a 2 KB structure image; a query costs a few milliseconds per near tie (at most
-    eight)."""
+    eight).
+    ``context_weight`` (``cf``; 0: off, the paper): each verified candidate's tau minus this
+    weight times its Scan Context distance to the query
+    (:func:`~c2f_jax.baselines.scan_context.column_shift_distance`, in [0, 1], rotation
+    invariant) is the score that ranks, is tie-broken and is accepted: hand-made evidence of the
+    scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (from its
+    points, not the BEV); a query costs one describe of it and ``k`` distances."""
 
     mode: str = "cf"
     k: int = 25
@@ -113,6 +120,7 @@ class RecognizerConfig:
     tie_radius: float = 10.0
     tie_peak_weight: float = 5.0
     align_yaws: tuple[float, ...] = ALIGN_YAWS
+    context_weight: float = 0.0
 
     def __post_init__(self):
         for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
@@ -145,7 +153,7 @@ class RecognizerConfig:
                 f"select_oblique compares the descriptors of single views: "
                 f"describe_turns={self.describe_turns} needs select_oblique=False"
             )
-        for name in ("turn_penalty", "verify_penalty"):
+        for name in ("turn_penalty", "verify_penalty", "context_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not (self.tie_margin >= 0 and self.tie_radius > 0 and self.tie_peak_weight >= 0):
@@ -167,6 +175,11 @@ class RecognizerConfig:
         return self.mode == "cf" and self.tie_margin > 0
 
     @property
+    def fuses_context(self) -> bool:
+        """Whether verified taus are fused with Scan Context (``cf`` with ``context_weight``)."""
+        return self.mode == "cf" and self.context_weight > 0
+
+    @property
     def depth(self) -> int:
         """Descriptor candidates retrieved per query: enough for Recall@N and for ``k``."""
         return max(self.num_ranked, self.k)
@@ -185,8 +198,10 @@ class QueryResult:
 
     ``candidates`` ``[R]``: descriptor ranking (``-1`` padding), ``distances`` ``[R]`` their
     descriptor distances, ``taus`` ``[R]`` their overlap scores (``nan`` where not verified).
-    ``ranking`` / ``ranking_scores`` ``[R]``: this mode's final order (score: tau, or
-    ``1 - d / 2`` in ``ad``). ``match`` / ``score`` are its first entry.
+    ``ranking`` / ``ranking_scores`` ``[R]``: this mode's final order (score: tau, minus the
+    weighted Scan Context distance with ``context_weight``, or ``1 - d / 2`` in ``ad``).
+    ``match`` / ``score`` are its first entry. ``context_distances`` ``[R]``: the Scan Context
+    distance of each candidate (``nan`` where not verified; ``None`` without ``context_weight``).
     """
 
     index: int
@@ -199,6 +214,7 @@ class QueryResult:
     accepted: bool
     timings: dict[str, float] = field(default_factory=dict)
     num_verified: int = 0
+    context_distances: np.ndarray | None = None
 
     @property
     def match(self) -> int:
@@ -442,7 +458,7 @@ class PlaceRecognizer:
         """Insert a scan without searching; returns its database index. Encodes only the views
         the descriptor needs (not the query views of ``verify_turns``)."""
         views, keys = self._embed(self._voxelize(scan, {})[0], {}, self._insert_turns)
-        return self._insert(views[0], keys, {})
+        return self._insert(views[0], self._with_context(scan, keys, {}), {})
 
     def query(self, scan, exclude: int | None = None) -> QueryResult:
         """Search the database without inserting (``exclude`` newest scans skipped)."""
@@ -467,6 +483,7 @@ class PlaceRecognizer:
         (:meth:`_with_probe`; the oblique views only with ``select_oblique``)."""
         bevs = self._voxelize(scan, timings, shifted=True)
         views, keys = self._embed(bevs[0], timings, structure=False)
+        keys = self._with_context(scan, keys, timings)
         spectra = None
         turned_from = 1 + len(self.config.shifts)
         if self.config.aligns:
@@ -479,6 +496,14 @@ class PlaceRecognizer:
             probed["structure_views"] = spectra
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
+
+    def _with_context(self, scan, keys: dict, timings) -> dict:
+        """``keys`` + ``"context"``, the scan's Scan Context ``[R, S]``, when fusing it."""
+        if not self.config.fuses_context:
+            return keys
+        points = np.asarray(getattr(scan, "points", scan))
+        context = _timed(timings, "context", scan_context.scan_context, points)
+        return {**keys, "context": context}
 
     def _with_probe(self, views, moved, keys, timings) -> dict:
         """``keys`` + ``"probe"``, the query descriptors the selection compares (``[V, D]``: as
@@ -532,6 +557,11 @@ class PlaceRecognizer:
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
             pool_taus = self._verify(feat, pool, len(pool), timings)
             taus[: cfg.k] = pool_taus[: cfg.k]
+            if cfg.fuses_context:
+                pool_context = self._context_distances(keys["context"], pool, timings)
+                context = np.full(len(idx), np.nan)
+                context[: cfg.k] = pool_context[: cfg.k]
+                pool_taus = pool_taus - cfg.context_weight * pool_context
             if cfg.aligns:
                 order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
             else:
@@ -553,8 +583,9 @@ class PlaceRecognizer:
         pairs = cfg.k * (2 if cfg.union_turns > 1 else 1)
         verified = {"ad": 0, "cf": pairs, "exhaustive": num_database}[cfg.mode]
         return QueryResult(
-            index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified
-        )
+            index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified,
+            context if cfg.fuses_context else None,
+        )  # fmt: skip
 
     def _tie_break(self, spectra, pool: np.ndarray, taus: np.ndarray, timings) -> np.ndarray:
         """``[K]`` order of the candidates ``pool`` by ``taus`` with the near ties aligned by
@@ -576,6 +607,18 @@ class PlaceRecognizer:
         return alignment.tie_break(
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
+
+    def _context_distances(self, context, pool: np.ndarray, timings) -> np.ndarray:
+        """``[K]`` Scan Context distance of the query's ``context`` ``[R, S]`` to the database
+        rows ``pool`` (``-1`` -> ``nan``)."""
+        start = time.perf_counter()
+        out = np.full(len(pool), np.nan)
+        valid = pool >= 0
+        if valid.any():
+            rows = np.asarray(jnp.take(self._store.data["context"], pool[valid], axis=0))
+            out[valid] = scan_context.column_shift_distance(context, rows)[0]
+        timings["context"] = timings.get("context", 0.0) + time.perf_counter() - start
+        return out
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
         """Overlap score of the query views ``feat`` ``[T, h, w, C]`` against database rows

@@ -510,3 +510,35 @@ def test_align_yaws_add_tie_break_views_only():
     np.testing.assert_array_equal(results[()].candidates, results[(30.0,)].candidates)
     np.testing.assert_allclose(results[()].taus, results[(30.0,)].taus, atol=1e-6)
     assert peaks[(30.0,)] > 0.5 > 2 * peaks[()]
+
+
+def test_context_weight_ranks_by_tau_minus_the_scan_context_distance():
+    """With ``context_weight`` the candidates and taus stay those of tau alone; each verified
+    candidate's Scan Context distance is the baseline's, and the ranking is by tau minus the
+    weighted distance (a huge weight ranks by the distance: the query's own scan first)."""
+    from c2f_jax.baselines import scan_context
+
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    base = RecognizerConfig(
+        mode="cf", k=8, num_ranked=8, exclude=0, shifts=(), oblique=(), tie_margin=0.0
+    )
+    recognizers = {w: PlaceRecognizer(net, params, dataclasses.replace(base, context_weight=w))
+                   for w in (0.0, 0.5, 1e3)}  # fmt: skip
+    for rec in recognizers.values():
+        for cloud in clouds:
+            rec.add(cloud)
+    contexts = np.stack([scan_context.scan_context(c) for c in clouds])
+    for q in (2, 7, 11):
+        got = {w: rec.query(clouds[q]) for w, rec in recognizers.items()}
+        assert got[0.0].context_distances is None
+        for w in (0.5, 1e3):
+            r = got[w]
+            np.testing.assert_array_equal(r.candidates, got[0.0].candidates)
+            np.testing.assert_allclose(r.taus, got[0.0].taus, atol=1e-6)
+            want = scan_context.column_shift_distance(contexts[q], contexts[r.candidates])[0]
+            np.testing.assert_allclose(r.context_distances, want, atol=1e-6)
+            fused = r.taus - w * want
+            assert set(r.ranking) == set(r.candidates)
+            np.testing.assert_allclose(r.ranking_scores, np.sort(fused)[::-1], rtol=1e-6)
+        assert got[1e3].match == q and got[1e3].context_distances.min() == pytest.approx(0.0)

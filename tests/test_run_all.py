@@ -31,6 +31,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         tie_radius=10.0,
         tie_peak_weight=0.0,
         align_yaws=(),
+        context_weight=0.0,
         render_workers=1,
         out=tmp_path,
     )

@@ -16,9 +16,10 @@ import recall_split  # noqa: E402
 import tie_break_grid  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def toy_run(tmp_path_factory):
-    """A CF run of random tiny weights (near-flat taus, so many near ties) with oblique views."""
+@pytest.fixture(scope="module", params=[0.0, 0.5], ids=["tau", "tau-context"])
+def toy_run(tmp_path_factory, request):
+    """A CF run of random tiny weights (near-flat taus, so many near ties) with oblique views,
+    ranked by tau or by tau minus the weighted Scan Context distance."""
     out = tmp_path_factory.mktemp("tie_break")
     seq = ToySequence()
     config = toy_eval_config(
@@ -29,6 +30,7 @@ def toy_run(tmp_path_factory):
         oblique=(45.0, 315.0),
         tie_margin=0.3,
         tie_peak_weight=5.0,
+        context_weight=request.param,
         plots=False,
         scan_context=False,
     )
@@ -36,11 +38,11 @@ def toy_run(tmp_path_factory):
         recall_split.sequence_recall(config, sequence=seq, progress=False, run_dir=out / "toy")
     saved = json.loads((out / "toy" / "config.json").read_text())["eval"]
     voxel = get_config("tiny").voxel
-    return tie_break_grid.run_arrays(out / "toy", seq, saved, voxel), saved
+    return tie_break_grid.run_arrays(out / "toy", seq, saved, voxel), saved, seq
 
 
 def test_the_runs_own_setting_gives_back_its_choices(toy_run):
-    run, saved = toy_run
+    run, saved, _ = toy_run
     assert len(run["taus"]) > 5
     assert tie_break_grid.reproduced(run) == len(run["taus"])
     ties = [
@@ -50,10 +52,25 @@ def test_the_runs_own_setting_gives_back_its_choices(toy_run):
     own = (saved["tie_margin"], saved["tie_peak_weight"])
     counts = tie_break_grid.grid([run], [own[0], 0.0], [own[1]])
     right = run["right"][np.arange(len(run["stored"])), run["stored"]].sum()
-    assert counts[own] == right
+    assert counts[(*own, None)] == right
+
+
+def test_context_distances_are_the_recognizers(toy_run):
+    """Computed from the scans they equal what a fused run stored (zeros for a run by tau)."""
+    run, saved, seq = toy_run
+    computed = tie_break_grid.context_distances(seq, run["queries"], run["cands"])
+    assert np.all((computed >= 0) & (computed <= 1))
+    if saved["context_weight"]:
+        np.testing.assert_allclose(run["context"], computed, atol=1e-6)
+        by = {w: tie_break_grid.choices(tie_break_grid.scores(run, w), run["offsets"],
+                                        run["peaks"], saved["tie_margin"], 10.0, 5.0)
+              for w in (None, 0.0)}  # fmt: skip
+        assert np.any(by[None] != by[0.0])  # the fused run ranked some query otherwise
+    else:
+        assert not run["context"].any()
 
 
 def test_margin_zero_ranks_by_tau_alone(toy_run):
-    run, _ = toy_run
+    run, _, _ = toy_run
     first = tie_break_grid.choices(run["taus"], run["offsets"], run["peaks"], 0.0, 10.0, 5.0)
     np.testing.assert_array_equal(first, np.nanargmax(run["taus"], axis=1))
