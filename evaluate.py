@@ -123,7 +123,7 @@ flags.DEFINE_float(
     "context_weight",
     None,
     "cf: rank the verified candidates by tau minus this weight x their Scan Context distance to "
-    "the query; 0: by tau alone (the paper). Default: RecognizerConfig's (0).",
+    "the query; 0: by tau alone (the paper). Default: RecognizerConfig's (0.7).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")

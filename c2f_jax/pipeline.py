@@ -89,14 +89,14 @@ class RecognizerConfig:
     views for the tie-break alone, the query voxelized turned by each angle (beside its quarter
     turns and oblique views), so the peak of a place seen at a heading between those is
     measured near its own; each costs one voxelization and, per near tie, one inverse FFT.
-    ``ranking_scores`` stay the taus, so they need not decrease along the ranking. Each database
-    scan keeps a 2 KB structure image; a query costs a few milliseconds per near tie (at most
-    eight).
-    ``context_weight`` (``cf``; 0: off, the paper): each verified candidate's tau minus this
-    weight times its Scan Context distance to the query
-    (:func:`~c2f_jax.baselines.scan_context.column_shift_distance`, in [0, 1], rotation
-    invariant) is the score that ranks, is tie-broken and is accepted: hand-made evidence of the
-    scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (from its
+    ``ranking_scores`` stay the scores (taus, or fused as below), so they need not decrease along
+    the ranking. Each database scan keeps a 2 KB structure image; a query costs a few
+    milliseconds per near tie (at most eight).
+    ``context_weight`` (``cf``; default 0.7 since the thirtieth session; 0: off, the paper):
+    each verified candidate's tau minus this weight times its Scan Context distance to the
+    query (:func:`~c2f_jax.baselines.scan_context.column_shift_distance`, in [0, 1], rotation
+    invariant) is the score that ranks, is tie-broken and is accepted: hand-made evidence from
+    the scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (of its
     points, not the BEV); a query costs one describe of it and ``k`` distances."""
 
     mode: str = "cf"
@@ -120,7 +120,7 @@ class RecognizerConfig:
     tie_radius: float = 10.0
     tie_peak_weight: float = 5.0
     align_yaws: tuple[float, ...] = ALIGN_YAWS
-    context_weight: float = 0.0
+    context_weight: float = 0.7
 
     def __post_init__(self):
         for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):

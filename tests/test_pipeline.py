@@ -39,6 +39,7 @@ def online(mode: str, storage: str = "float32"):
         shifts=(),
         oblique=(),
         tie_margin=0.0,
+        context_weight=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -186,6 +187,7 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
         shifts=(),
         oblique=(),
         tie_margin=0.0,
+        context_weight=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
@@ -277,6 +279,7 @@ def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
         shifts=(),
         oblique=(),
         tie_margin=0.0,
+        context_weight=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     scans = toy()[1]
@@ -461,6 +464,7 @@ def test_verify_penalty_discounts_only_the_views_across_the_road(penalty):
         oblique=(45.0,),
         select_oblique=False,
         tie_margin=0.0,
+        context_weight=0.0,
     )
     recognizers = {
         "all": PlaceRecognizer(net, params, base),
