@@ -1,7 +1,8 @@
 """What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
-default views and tie-break (its structure views every 15 degrees), with those views at the
-quarter turns and oblique views only (``align_yaws=()``, before the twenty-ninth session), with
-the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, without the
+default views, tie-break (its structure views every 15 degrees) and Scan Context in the ranking,
+without Scan Context (``context_weight=0``, before the thirtieth session), with the tie-break's
+views at the quarter turns and oblique views only (``align_yaws=()``, before the twenty-ninth),
+with the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, without the
 tie-break, without the oblique views, and with the query as it is (the paper), in one run.
 
     python bench/query_views.py                       # shipped weights, simulated 07
@@ -25,11 +26,16 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 SETTINGS = {
     "defaults": {},
-    "tie-break views at the quarter turns and oblique views only (before)": {"align_yaws": ()},
+    "no Scan Context in the ranking (before)": {"context_weight": 0.0},
+    "tie-break views at the quarter turns and oblique views only (before)": {
+        "align_yaws": (),
+        "context_weight": 0.0,
+    },
     "tie-break by tau, margin 0.05 (before)": {
         "tie_margin": 0.05,
         "tie_peak_weight": 0.0,
         "align_yaws": (),
+        "context_weight": 0.0,
     },
     "no structure tie-break": {"tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
@@ -39,6 +45,7 @@ SETTINGS = {
         "shifts": (),
         "oblique": (),
         "tie_margin": 0.0,
+        "context_weight": 0.0,
     },
 }
 
