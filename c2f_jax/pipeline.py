@@ -96,8 +96,8 @@ class RecognizerConfig:
     each verified candidate's tau minus this weight times its Scan Context distance to the
     query (:func:`~c2f_jax.baselines.scan_context.column_shift_distance`, in [0, 1], rotation
     invariant) is the score that ranks, is tie-broken and is accepted: hand-made evidence from
-    the scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (of its
-    points, not the BEV); a query costs one describe of it and ``k`` distances."""
+    the scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (of
+    its points, not the BEV); a query costs one describe of it and ``k`` distances."""
 
     mode: str = "cf"
     k: int = 25
@@ -544,6 +544,7 @@ class PlaceRecognizer:
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
         taus = np.full(len(idx), np.nan)
+        context = None
         if cfg.mode == "ad":
             ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
         elif cfg.mode == "cf":
@@ -584,7 +585,7 @@ class PlaceRecognizer:
         verified = {"ad": 0, "cf": pairs, "exhaustive": num_database}[cfg.mode]
         return QueryResult(
             index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified,
-            context if cfg.fuses_context else None,
+            context,
         )  # fmt: skip
 
     def _tie_break(self, spectra, pool: np.ndarray, taus: np.ndarray, timings) -> np.ndarray:
