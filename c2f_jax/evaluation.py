@@ -220,7 +220,7 @@ RUNTIME_LABELS = {
     "select": "Affinity-based candidate selection",
     "verify": "Pairwise overlap estimation (per query)",
     "align": "Structure alignment of near ties (per query)",
-    "context": "Scan Context of the query + its K distances (fused)",
+    "context": "Scan Context in the ranking (per query)",
     "prepare": "Overlap entry of the new scan (database side)",
 }
 
