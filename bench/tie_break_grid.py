@@ -77,10 +77,9 @@ def choices(taus, offsets, peaks, margin: float, radius: float, weight: float) -
 
 def load_run(folder: Path, yaws=None, context: bool = False):
     """A run folder's revisit queries: ``dict`` with ``queries`` ``[Q]``, ``cands``, ``right``
-    ``[Q, K]``, ``taus``,
-    ``context`` (Scan Context distances; zeros unless the run stored them or ``context``),
-    ``offsets``, ``peaks``, the stored first column ``stored`` ``[Q]`` and the run's ``eval``
-    settings."""
+    ``[Q, K]``, ``taus``, ``context`` (Scan Context distances; zeros unless the run stored them
+    or ``context`` asks to compute them), ``offsets``, ``peaks``, the stored first column
+    ``stored`` ``[Q]`` and the run's ``eval`` settings."""
     from revisit_kinds import run_sequence
 
     from c2f_jax.evaluation import EvalConfig, load_model
@@ -137,8 +136,9 @@ def run_arrays(
     offsets, peaks = candidate_alignment(sequence, queries, cands, yaws, voxel)
     right = metrics.match_correct(positions, queries, cands, saved["radius"])
     return dict(
-        right=right, queries=queries, cands=cands, taus=taus, context=distances, offsets=offsets, peaks=peaks, stored=stored,
-        saved=saved, own_views=tuple(yaws) == tuple(own),
+        right=right, queries=queries, cands=cands, taus=taus, context=distances,
+        offsets=offsets, peaks=peaks, stored=stored, saved=saved,
+        own_views=tuple(yaws) == tuple(own),
     )  # fmt: skip
 
 
