@@ -36,7 +36,12 @@ flags.DEFINE_enum(
 flags.DEFINE_integer("k", 25, "Candidates verified by the overlap head (cf).")
 flags.DEFINE_integer("exclude", 50, "Exclusion window: the newest scans a query may not match.")
 flags.DEFINE_float("radius", 10.0, "True-match radius in metres (2-D).")
-flags.DEFINE_float("threshold", 0.5, "Accept a loop closure when its score (tau) reaches this.")
+flags.DEFINE_float(
+    "threshold",
+    0.5,
+    "Accept a loop closure when its score (cf: tau minus context_weight x the Scan Context "
+    "distance) reaches this.",
+)
 flags.DEFINE_integer(
     "verify_turns",
     None,
