@@ -613,11 +613,8 @@ class PlaceRecognizer:
         """``[K]`` Scan Context distance of the query's ``context`` ``[R, S]`` to the database
         rows ``pool`` (``-1`` -> ``nan``)."""
         start = time.perf_counter()
-        out = np.full(len(pool), np.nan)
-        valid = pool >= 0
-        if valid.any():
-            rows = np.asarray(jnp.take(self._store.data["context"], pool[valid], axis=0))
-            out[valid] = scan_context.column_shift_distance(context, rows)[0]
+        rows = np.asarray(jnp.take(self._store.data["context"], np.maximum(pool, 0), axis=0))
+        out = np.where(pool >= 0, scan_context.column_shift_distance(context, rows)[0], np.nan)
         timings["context"] = timings.get("context", 0.0) + time.perf_counter() - start
         return out
 
