@@ -124,7 +124,8 @@ class RunRecord:
 
     def stacked(self) -> dict[str, np.ndarray]:
         """``queries [Q]``, ``candidates/distances/taus/ranking/ranking_scores [Q, R]``, ``accepted [Q]``
-        (and ``context_distances [Q, R]`` when the recognizer fused Scan Context)."""
+        (and ``context_distances``, ``context_shifts [Q, R]`` when the recognizer fused Scan
+        Context, ``view_taus [Q, R, T]`` when it verified)."""
         rs = self.answered
         out = {"queries": np.asarray([r.index for r in rs], np.int64)}
         for key in ("candidates", "distances", "taus", "ranking", "ranking_scores"):
@@ -132,8 +133,10 @@ class RunRecord:
             dtype = np.int64 if key in ("candidates", "ranking") else np.float64
             out[key] = np.asarray([getattr(r, key) for r in rs], dtype).reshape(len(rs), width)
         out["accepted"] = np.asarray([r.accepted for r in rs], bool)
-        if rs and all(r.context_distances is not None for r in rs):
-            out["context_distances"] = np.stack([r.context_distances for r in rs])
+        for key in ("context_distances", "context_shifts", "view_taus"):
+            if rs and all(getattr(r, key) is not None for r in rs):
+                stacked = np.stack([getattr(r, key) for r in rs])
+                out[key] = stacked.astype(np.float32) if key == "view_taus" else stacked
         return out
 
 

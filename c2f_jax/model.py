@@ -49,6 +49,7 @@ _JITTED: dict[str, tuple[str, ...]] = {
     "prepare_candidate": (),
     "verify": (),
     "verify_turned": (),
+    "verify_views": (),
     "feature_mask": (),
 }
 
@@ -248,13 +249,18 @@ class Network:
         the index of the view that gave it. The overlap head is not rotation-equivariant, so a
         reverse revisit scores far higher against the query turned by 180 degrees.
         """
-        if not isinstance(cand_feats, overlap.Entry):  # prepare the candidates once, not per view
-            self._check(cand_feats, self.config.feature_shape, "cand_feats")
-            cand_feats = self.apply_prepare_candidate(params, cand_feats)
-        taus = jnp.stack([self.apply_verify(params, v, cand_feats)[0] for v in query_views])
+        taus = self.apply_verify_views(params, query_views, cand_feats)
         if penalty is not None:
             taus = taus - jnp.asarray(penalty, taus.dtype)[:, None]
         return jnp.max(taus, axis=0), jnp.argmax(taus, axis=0)
+
+    def apply_verify_views(self, params: Params, query_views: jax.Array, cand_feats) -> jax.Array:
+        """``[T, K]`` tau of each of the query's views ``[T, h, w, C]`` against each candidate
+        (as in :meth:`apply_verify_turned`, before the maximum)."""
+        if not isinstance(cand_feats, overlap.Entry):  # prepare the candidates once, not per view
+            self._check(cand_feats, self.config.feature_shape, "cand_feats")
+            cand_feats = self.apply_prepare_candidate(params, cand_feats)
+        return jnp.stack([self.apply_verify(params, v, cand_feats)[0] for v in query_views])
 
     apply_encoder = apply_encode
     apply_descriptor = apply_describe

@@ -201,7 +201,10 @@ class QueryResult:
     ``ranking`` / ``ranking_scores`` ``[R]``: this mode's final order (score: tau, minus the
     weighted Scan Context distance with ``context_weight``, or ``1 - d / 2`` in ``ad``).
     ``match`` / ``score`` are its first entry. ``context_distances`` ``[R]``: the Scan Context
-    distance of each candidate (``nan`` where not verified; ``None`` without ``context_weight``).
+    distance of each candidate (``nan`` where not verified; ``None`` without ``context_weight``)
+    and ``context_shifts`` ``[R]`` its best column shift (sectors). ``view_taus`` ``[R, T]``
+    (``cf``, ``exhaustive``): the tau of each verified query view (``taus`` is their maximum
+    after ``verify_penalty``).
     """
 
     index: int
@@ -215,6 +218,8 @@ class QueryResult:
     timings: dict[str, float] = field(default_factory=dict)
     num_verified: int = 0
     context_distances: np.ndarray | None = None
+    context_shifts: np.ndarray | None = None
+    view_taus: np.ndarray | None = None
 
     @property
     def match(self) -> int:
@@ -287,12 +292,12 @@ def _kernels(network):
         return select_candidates(query_desc, db_desc, k, valid, turn_penalty)
 
     @jax.jit
-    def verify_at(params, query_views, entries, idx, penalty):
-        """Best tau of the query's views ``[T, h, w, C]`` against database rows ``idx``, each
-        view's ``penalty`` ``[T]`` subtracted."""
+    def verify_at(params, query_views, entries, idx):
+        """``[K, T]`` tau of each of the query's views ``[T, h, w, C]`` against the database
+        rows ``idx`` ``[K]`` (``nan`` where ``idx < 0``)."""
         rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
-        tau = network.apply_verify_turned(params, query_views, rows, penalty)[0]
-        return jnp.where(idx >= 0, tau, jnp.nan)
+        taus = network.apply_verify_views(params, query_views, rows).T
+        return jnp.where(idx[:, None] >= 0, taus, jnp.nan)
 
     @functools.partial(jax.jit, static_argnames="storage")
     def prepare(params, feat, storage):
@@ -384,7 +389,7 @@ class PlaceRecognizer:
         reverse = turns // 2  # the view turned by 180 degrees
         verify_penalty[[t for t in range(1, turns) if t != reverse]] = config.verify_penalty
         verify_penalty[turns + shifts :] = config.verify_penalty
-        self._verify_penalty = jnp.asarray(verify_penalty)
+        self._verify_penalty = verify_penalty
 
     def __len__(self) -> int:
         return self._store.size
@@ -544,7 +549,7 @@ class PlaceRecognizer:
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
         taus = np.full(len(idx), np.nan)
-        context = None
+        context = shifts = view_taus = None
         if cfg.mode == "ad":
             ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
         elif cfg.mode == "cf":
@@ -556,12 +561,15 @@ class PlaceRecognizer:
                 extra = np.asarray(extra)
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
-            pool_taus = self._verify(feat, pool, len(pool), timings)
+            pool_views = self._verify(feat, pool, len(pool), timings)
+            pool_taus = self._best_view(pool_views)
             taus[: cfg.k] = pool_taus[: cfg.k]
+            view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
+            view_taus[: cfg.k] = pool_views[: cfg.k]
             if cfg.fuses_context:
-                pool_context = self._context_distances(keys["context"], pool, timings)
-                context = np.full(len(idx), np.nan)
-                context[: cfg.k] = pool_context[: cfg.k]
+                pool_context, pool_shifts = self._context_distances(keys["context"], pool, timings)
+                context, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
+                context[: cfg.k], shifts[: cfg.k] = pool_context[: cfg.k], pool_shifts[: cfg.k]
                 pool_taus = pool_taus - cfg.context_weight * pool_context
             if cfg.aligns:
                 order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
@@ -574,8 +582,10 @@ class PlaceRecognizer:
             scores = np.concatenate([pool_taus[order], np.full(len(rest) + pad, np.nan)])
             scores = scores[: len(idx)]
         else:
-            all_taus = self._verify(feat, np.arange(num_database), cfg.chunk, timings)
+            all_views = self._verify(feat, np.arange(num_database), cfg.chunk, timings)
+            all_taus = self._best_view(all_views)
             taus = np.where(idx >= 0, all_taus[np.maximum(idx, 0)], np.nan)
+            view_taus = np.where(idx[:, None] >= 0, all_views[np.maximum(idx, 0)], np.nan)
             order = np.argsort(-all_taus, kind="stable")[: len(idx)]
             pad = len(idx) - len(order)
             ranking = np.concatenate([order, np.full(pad, -1)])
@@ -585,7 +595,7 @@ class PlaceRecognizer:
         verified = {"ad": 0, "cf": pairs, "exhaustive": num_database}[cfg.mode]
         return QueryResult(
             index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified,
-            context,
+            context, shifts, view_taus,
         )  # fmt: skip
 
     def _tie_break(self, spectra, pool: np.ndarray, taus: np.ndarray, timings) -> np.ndarray:
@@ -609,18 +619,29 @@ class PlaceRecognizer:
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
 
-    def _context_distances(self, context, pool: np.ndarray, timings) -> np.ndarray:
-        """``[K]`` Scan Context distance of the query's ``context`` ``[R, S]`` to the database
-        rows ``pool`` (``-1`` -> ``nan``)."""
+    def _context_distances(self, context, pool: np.ndarray, timings):
+        """``([K], [K])`` Scan Context distance and best column shift of the query's ``context``
+        ``[R, S]`` to the database rows ``pool`` (``-1`` -> ``nan``)."""
         start = time.perf_counter()
         rows = np.asarray(jnp.take(self._store.data["context"], np.maximum(pool, 0), axis=0))
-        out = np.where(pool >= 0, scan_context.column_shift_distance(context, rows)[0], np.nan)
+        distance, shift = scan_context.column_shift_distance(context, rows)
+        valid = pool >= 0
         timings["context"] = timings.get("context", 0.0) + time.perf_counter() - start
+        return np.where(valid, distance, np.nan), np.where(valid, shift, np.nan)
+
+    def _best_view(self, view_taus: np.ndarray) -> np.ndarray:
+        """``[K]`` best tau over the views of ``view_taus`` ``[K, T]`` after ``verify_penalty``
+        (``nan`` rows stay ``nan``)."""
+        penalised = view_taus - self._verify_penalty
+        out = np.full(len(view_taus), np.nan)
+        valid = ~np.isnan(penalised).all(axis=1)
+        out[valid] = penalised[valid].max(axis=1)
         return out
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
-        """Overlap score of the query views ``feat`` ``[T, h, w, C]`` against database rows
-        ``idx`` (``-1`` -> ``nan``), in calls of ``size`` pairs (one compiled shape)."""
+        """``[K, T]`` overlap score of each of the query views ``feat`` ``[T, h, w, C]`` against
+        database rows ``idx`` ``[K]`` (``-1`` -> ``nan``), in calls of ``size`` pairs (one
+        compiled shape)."""
         padded = np.full(-(-len(idx) // size) * size, -1, np.int32)
         padded[: len(idx)] = idx
         entries = self._store.data["entry"]
@@ -633,7 +654,6 @@ class PlaceRecognizer:
                 feat,
                 entries,
                 jnp.asarray(padded[i : i + size]),
-                self._verify_penalty,
             )
             for i in range(0, len(padded), size)
         ]
