@@ -84,6 +84,10 @@ def test_metrics_match_the_rankings_on_disk(toy_run):
     assert set(m["cf"]["recall_at_n"]) == {str(n) for n in range(1, 26)}
     assert 0.0 <= m["cf"]["f1_max"] <= 1.0
     assert ranks["descriptors"].shape == (len(seq), 32)
+    views = ranks["view_taus"]  # the recognizer's ten query views, the K verified filled
+    assert views.shape == (*ranks["taus"].shape, 10) and views.dtype == np.float32
+    np.testing.assert_allclose(views[:, :4].max(-1), ranks["taus"][:, :4], atol=1e-6)
+    assert ranks["context_shifts"].shape == ranks["context_distances"].shape
     sc = m["scan_context"]  # the baseline beside ours, same queries and protocol
     assert (
         sc["num_queries"] == m["ad"]["num_queries"]

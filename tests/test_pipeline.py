@@ -546,3 +546,32 @@ def test_context_weight_ranks_by_tau_minus_the_scan_context_distance():
             assert set(r.ranking) == set(r.candidates)
             np.testing.assert_allclose(r.ranking_scores, np.sort(fused)[::-1], rtol=1e-6)
         assert got[1e3].match == q and got[1e3].context_distances.min() == pytest.approx(0.0)
+
+
+def test_view_taus_are_each_query_views_tau_and_context_shifts_the_baselines():
+    """``view_taus`` ``[R, T]`` holds each verified view's own tau (view 0: the query as it
+    is, as ``Network.verify`` scores it; ``taus`` their maximum); ``context_shifts`` the
+    Scan Context baseline's best column shift of each candidate."""
+    from c2f_jax.baselines import scan_context
+
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    cfg = RecognizerConfig(
+        mode="cf", k=6, num_ranked=8, exclude=0, verify_turns=4, shifts=(4.0,),
+        oblique=(45.0,), tie_margin=0.0, context_weight=0.5,
+    )  # fmt: skip
+    rec = PlaceRecognizer(net, params, cfg)
+    for cloud in clouds:
+        rec.add(cloud)
+    feats = net.encode(params, np.stack([voxelize_scan(c, net.config.voxel) for c in clouds]))
+    contexts = np.stack([scan_context.scan_context(c) for c in clouds])
+    for q in (1, 8):
+        r = rec.query(clouds[q])
+        verified = r.candidates[: cfg.k]
+        assert r.view_taus.shape == (cfg.num_ranked, 4 + 1 + 1)
+        assert np.isnan(r.view_taus[cfg.k :]).all()
+        np.testing.assert_allclose(r.view_taus[: cfg.k].max(1), r.taus[: cfg.k], atol=1e-6)
+        own = net.verify(params, feats[q], feats[verified])[0]
+        np.testing.assert_allclose(r.view_taus[: cfg.k, 0], own, atol=1e-4)
+        want = scan_context.column_shift_distance(contexts[q], contexts[verified])[1]
+        np.testing.assert_array_equal(r.context_shifts[: cfg.k], want)
