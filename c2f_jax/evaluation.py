@@ -125,7 +125,7 @@ class RunRecord:
     def stacked(self) -> dict[str, np.ndarray]:
         """``queries [Q]``, ``candidates/distances/taus/ranking/ranking_scores [Q, R]``, ``accepted [Q]``
         (and ``context_distances``, ``context_shifts [Q, R]`` when the recognizer fused Scan
-        Context, ``view_taus [Q, R, T]`` when it verified)."""
+        Context, ``view_taus [Q, R, T]`` and ``headings [Q, R]`` when it verified)."""
         rs = self.answered
         out = {"queries": np.asarray([r.index for r in rs], np.int64)}
         for key in ("candidates", "distances", "taus", "ranking", "ranking_scores"):
@@ -133,7 +133,7 @@ class RunRecord:
             dtype = np.int64 if key in ("candidates", "ranking") else np.float64
             out[key] = np.asarray([getattr(r, key) for r in rs], dtype).reshape(len(rs), width)
         out["accepted"] = np.asarray([r.accepted for r in rs], bool)
-        for key in ("context_distances", "context_shifts", "view_taus"):
+        for key in ("context_distances", "context_shifts", "view_taus", "headings"):
             if rs and all(getattr(r, key) is not None for r in rs):
                 stacked = np.stack([getattr(r, key) for r in rs])
                 out[key] = stacked.astype(np.float32) if key == "view_taus" else stacked

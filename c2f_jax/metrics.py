@@ -82,6 +82,11 @@ def revisit_geometry(
     return distance, turn
 
 
+def wrap_degrees(degrees) -> np.ndarray:
+    """Angles in degrees wrapped to ``(-180, 180]``."""
+    return 180.0 - (180.0 - np.asarray(degrees, np.float64)) % 360.0
+
+
 def match_correct(
     positions_2d: np.ndarray, queries: np.ndarray, candidates: np.ndarray, radius: float = RADIUS
 ) -> np.ndarray:

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from c2f_jax import alignment
+from c2f_jax import alignment, metrics
 from c2f_jax.baselines import scan_context
 from c2f_jax.compact import FORMATS as STORAGE_FORMATS
 from c2f_jax.compact import compress
@@ -187,9 +187,13 @@ class RecognizerConfig:
 
 @dataclass(frozen=True)
 class LoopClosure:
+    """``tau``: the match's score; ``heading``: the query's estimated heading relative to the
+    match (degrees, counter-clockwise, ``nan`` if unknown), an initial guess for registration."""
+
     query: int
     match: int
     tau: float
+    heading: float = float("nan")
 
 
 @dataclass
@@ -204,7 +208,11 @@ class QueryResult:
     distance of each candidate (``nan`` where not verified; ``None`` without ``context_weight``)
     and ``context_shifts`` ``[R]`` its best column shift (sectors). ``view_taus`` ``[R, T]``
     (``cf``, ``exhaustive``): the tau of each verified query view (``taus`` is their maximum
-    after ``verify_penalty``).
+    after ``verify_penalty``; :attr:`PlaceRecognizer.view_headings` the heading each view
+    matches). ``headings`` ``[R]`` (``cf``, ``exhaustive``; along ``ranking``, ``nan`` where not
+    verified): the query's estimated heading relative to each ranked scan (degrees,
+    counter-clockwise, in (-180, 180]), from its Scan Context shift when the recognizer fuses
+    Scan Context (6-degree sectors), else from the heading of its best view.
     """
 
     index: int
@@ -220,6 +228,7 @@ class QueryResult:
     context_distances: np.ndarray | None = None
     context_shifts: np.ndarray | None = None
     view_taus: np.ndarray | None = None
+    headings: np.ndarray | None = None
 
     @property
     def match(self) -> int:
@@ -231,7 +240,12 @@ class QueryResult:
 
     @property
     def closure(self) -> LoopClosure | None:
-        return LoopClosure(self.index, self.match, self.score) if self.accepted else None
+        if not self.accepted:
+            return None
+        heading = float("nan")
+        if self.headings is not None:
+            heading = float(self.headings[0])
+        return LoopClosure(self.index, self.match, self.score, heading)
 
 
 def descriptor_similarity(distance):
@@ -390,6 +404,9 @@ class PlaceRecognizer:
         verify_penalty[[t for t in range(1, turns) if t != reverse]] = config.verify_penalty
         verify_penalty[turns + shifts :] = config.verify_penalty
         self._verify_penalty = verify_penalty
+        headings = [360.0 * t / turns for t in range(turns)] + [0.0] * shifts
+        headings = np.array(headings + [-a for a in config.oblique])
+        self._view_headings = metrics.wrap_degrees(headings)
 
     def __len__(self) -> int:
         return self._store.size
@@ -549,7 +566,7 @@ class PlaceRecognizer:
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
         taus = np.full(len(idx), np.nan)
-        context = shifts = view_taus = None
+        context = shifts = view_taus = headings = None
         if cfg.mode == "ad":
             ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
         elif cfg.mode == "cf":
@@ -562,7 +579,7 @@ class PlaceRecognizer:
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
             pool_views = self._verify(feat, pool, len(pool), timings)
-            pool_taus = self._best_view(pool_views)
+            pool_taus, pool_headings = self._best_view(pool_views)
             taus[: cfg.k] = pool_taus[: cfg.k]
             view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
             view_taus[: cfg.k] = pool_views[: cfg.k]
@@ -571,6 +588,8 @@ class PlaceRecognizer:
                 context, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
                 context[: cfg.k], shifts[: cfg.k] = pool_context[: cfg.k], pool_shifts[: cfg.k]
                 pool_taus = pool_taus - cfg.context_weight * pool_context
+                sectors = keys["context"].shape[1]
+                pool_headings = scan_context.shift_heading(pool_shifts, sectors)
             if cfg.aligns:
                 order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
             else:
@@ -579,23 +598,25 @@ class PlaceRecognizer:
             rest = idx[cfg.k :][(idx[cfg.k :] >= 0) & ~np.isin(idx[cfg.k :], pool)]
             pad = max(0, len(idx) - len(order) - len(rest))
             ranking = np.concatenate([pool[order], rest, np.full(pad, -1)])[: len(idx)]
-            scores = np.concatenate([pool_taus[order], np.full(len(rest) + pad, np.nan)])
-            scores = scores[: len(idx)]
+            tail = np.full(len(rest) + pad, np.nan)
+            scores = np.concatenate([pool_taus[order], tail])[: len(idx)]
+            headings = np.concatenate([pool_headings[order], tail])[: len(idx)]
         else:
             all_views = self._verify(feat, np.arange(num_database), cfg.chunk, timings)
-            all_taus = self._best_view(all_views)
+            all_taus, all_headings = self._best_view(all_views)
             taus = np.where(idx >= 0, all_taus[np.maximum(idx, 0)], np.nan)
             view_taus = np.where(idx[:, None] >= 0, all_views[np.maximum(idx, 0)], np.nan)
             order = np.argsort(-all_taus, kind="stable")[: len(idx)]
             pad = len(idx) - len(order)
             ranking = np.concatenate([order, np.full(pad, -1)])
             scores = np.concatenate([all_taus[order], np.full(pad, np.nan)])
+            headings = np.concatenate([all_headings[order], np.full(pad, np.nan)])
         accepted = bool(ranking[0] >= 0 and scores[0] >= cfg.threshold)
         pairs = cfg.k * (2 if cfg.union_turns > 1 else 1)
         verified = {"ad": 0, "cf": pairs, "exhaustive": num_database}[cfg.mode]
         return QueryResult(
             index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified,
-            context, shifts, view_taus,
+            context, shifts, view_taus, headings,
         )  # fmt: skip
 
     def _tie_break(self, spectra, pool: np.ndarray, taus: np.ndarray, timings) -> np.ndarray:
@@ -629,14 +650,24 @@ class PlaceRecognizer:
         timings["context"] = timings.get("context", 0.0) + time.perf_counter() - start
         return np.where(valid, distance, np.nan), np.where(valid, shift, np.nan)
 
-    def _best_view(self, view_taus: np.ndarray) -> np.ndarray:
-        """``[K]`` best tau over the views of ``view_taus`` ``[K, T]`` after ``verify_penalty``
-        (``nan`` rows stay ``nan``)."""
-        penalised = view_taus - self._verify_penalty
-        out = np.full(len(view_taus), np.nan)
-        valid = ~np.isnan(penalised).all(axis=1)
-        out[valid] = penalised[valid].max(axis=1)
-        return out
+    @property
+    def view_headings(self) -> np.ndarray:
+        """``[T]`` degrees: the heading of the query relative to a database scan (counter-
+        clockwise) that each verified query view matches, in the order of ``view_taus``: the
+        quarter turns (``+360 t / verify_turns``), the shifted views (0), the oblique views
+        (``-angle``: those views turn the query's sensor by ``+angle``)."""
+        return self._view_headings
+
+    def _best_view(self, view_taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``([K], [K])``: the best tau over the views of ``view_taus`` ``[K, T]`` after
+        ``verify_penalty``, and that view's :attr:`view_headings` (``nan`` rows: ``nan``)."""
+        penalised = np.nan_to_num(view_taus - self._verify_penalty, nan=-np.inf)
+        best = np.argmax(penalised, axis=1)
+        unverified = np.isnan(view_taus).all(axis=1)
+        taus = np.take_along_axis(penalised, best[:, None], axis=1)[:, 0]
+        return np.where(unverified, np.nan, taus), np.where(
+            unverified, np.nan, self._view_headings[best]
+        )
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
         """``[K, T]`` overlap score of each of the query views ``feat`` ``[T, h, w, C]`` against

@@ -38,24 +38,28 @@ def results_dir(config: EvalConfig, name: str) -> Path:
 def write_closures(
     path: Path, record: RunRecord, positions_2d: np.ndarray | None, radius: float
 ) -> Path:
-    """Accepted closures as CSV: ``query, match, tau, distance, correct`` (blank without poses)."""
+    """Accepted closures as CSV: ``query, match, tau, heading, distance, correct`` (``tau``: the
+    score; ``heading``: the estimated relative heading in degrees, blank if unknown; distance and
+    correct blank without poses)."""
     rows = [r for r in record.answered if r.accepted]
     q = np.asarray([r.index for r in rows], np.int64)
     m = np.asarray([r.match for r in rows], np.int64)
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["query", "match", "tau", "distance", "correct"])
+        writer.writerow(["query", "match", "tau", "heading", "distance", "correct"])
         if positions_2d is not None and len(rows):
             dist = metrics.match_distance(positions_2d, q, m)
             correct = dist <= radius
         else:
             dist, correct = [None] * len(rows), [None] * len(rows)
         for r, d, c in zip(rows, dist, correct):
+            heading = r.closure.heading
             writer.writerow(
                 [
                     r.index,
                     r.match,
                     f"{r.score:.6f}",
+                    f"{heading:.1f}" if np.isfinite(heading) else "",
                     "" if d is None else f"{d:.3f}",
                     "" if c is None else int(c),
                 ]

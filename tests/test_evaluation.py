@@ -34,7 +34,9 @@ def toy_run(tmp_path_factory):
     with pytest.warns(UserWarning, match="untrained"):
         folder, result = evaluation.evaluate(toy_config(tmp, threshold=threshold), sequence=seq)
     closures = [
-        (r.index, r.match, r.score) for r in online if r.num_database and r.score >= threshold
+        (r.index, r.match, r.score, r.headings[0])
+        for r in online
+        if r.num_database and r.score >= threshold
     ]
     return seq, folder, result, closures
 
@@ -101,9 +103,11 @@ def test_closures_csv_equals_the_online_loop(toy_run):
     with (folder / "closures.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(online) == result["closures"] > 0
-    for row, (query, match, tau) in zip(rows, online):
+    for row, (query, match, tau, heading) in zip(rows, online):
         assert (int(row["query"]), int(row["match"])) == (query, match)
         assert float(row["tau"]) == pytest.approx(tau, abs=1e-6)
+        assert float(row["heading"]) == pytest.approx(heading, abs=0.05)
+        assert heading / 6.0 == pytest.approx(round(heading / 6.0))  # Scan Context's sectors
         dist = np.linalg.norm(seq.positions_2d[query] - seq.positions_2d[match])
         assert float(row["distance"]) == pytest.approx(dist, abs=1e-3)
         assert int(row["correct"]) == int(dist <= 10.0)

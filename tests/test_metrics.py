@@ -138,3 +138,11 @@ def test_precision_recall_ties_and_no_positives():
 def test_bad_positions_shape():
     with pytest.raises(ValueError, match=r"\[N, 2\]"):
         metrics.revisits(np.zeros((5, 3)))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-1e4, 1e4, allow_nan=False))
+def test_wrap_degrees_is_in_the_half_open_circle_and_congruent(degrees):
+    wrapped = float(metrics.wrap_degrees(degrees))
+    assert -180.0 < wrapped <= 180.0
+    assert np.cos(np.radians(wrapped - degrees)) == pytest.approx(1.0, abs=1e-9)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from toyseq import ToySequence, tiny_network
 
+from c2f_jax import metrics
 from c2f_jax.descriptor import quarter_turns
 from c2f_jax.model import Network
 from c2f_jax.pipeline import GrowingStore, PlaceRecognizer, RecognizerConfig
@@ -575,3 +576,43 @@ def test_view_taus_are_each_query_views_tau_and_context_shifts_the_baselines():
         np.testing.assert_allclose(r.view_taus[: cfg.k, 0], own, atol=1e-4)
         want = scan_context.column_shift_distance(contexts[q], contexts[verified])[1]
         np.testing.assert_array_equal(r.context_shifts[: cfg.k], want)
+
+
+def _turned_points(points: np.ndarray, degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return (np.asarray(points)[:, :3] @ rot.T).astype(np.float32)
+
+
+def test_headings_estimate_the_querys_turn_against_the_match():
+    """The query is database scan 3 with its points turned by ``a`` (its sensor by ``-a``):
+    the verified view that sees scan 3's own BEV is the one whose ``view_headings`` entry is
+    ``-a``, and with Scan Context fused the heading of scan 3 is ``-a`` to a sector."""
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    base = RecognizerConfig(
+        mode="cf", k=12, num_ranked=12, exclude=0, shifts=(4.0,), oblique=(45.0,),
+        tie_margin=0.0, context_weight=0.0, threshold=-1.0,
+    )  # fmt: skip
+    by_views = PlaceRecognizer(net, params, base)
+    by_context = PlaceRecognizer(net, params, dataclasses.replace(base, context_weight=0.5))
+    headings = by_views.view_headings
+    np.testing.assert_allclose(headings, [0, 90, 180, -90, 0, -45])
+    own = net.encode(params, voxelize_scan(clouds[3], net.config.voxel)[None])[0]
+    for turn in (90.0, -90.0, 180.0, 45.0):
+        views = np.asarray(by_views._embed_query(_turned_points(clouds[3], turn), {})[2])
+        nearest = np.argmin(np.abs(views - np.asarray(own)).mean(axis=(1, 2, 3)))
+        assert headings[nearest] == metrics.wrap_degrees(-turn)
+    for rec in (by_views, by_context):
+        for cloud in clouds:
+            rec.add(cloud)
+    r = by_views.query(_turned_points(clouds[3], 90.0))
+    view = int(np.flatnonzero(r.candidates == 3)[0])
+    row = int(np.flatnonzero(r.ranking == 3)[0])
+    assert r.headings[row] == headings[np.argmax(r.view_taus[view])]
+    for turn in (90.0, 30.0, -150.0):
+        r = by_context.query(_turned_points(clouds[3], turn))
+        row = int(np.flatnonzero(r.ranking == 3)[0])
+        assert abs(metrics.wrap_degrees(r.headings[row] + turn)) <= 6.0
+        assert np.isnan(r.headings).sum() == 0  # all 12 verified
+        assert r.closure.heading == r.headings[0]

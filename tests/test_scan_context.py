@@ -12,6 +12,7 @@ from c2f_jax.baselines.scan_context import (
     retrieve,
     ring_key,
     scan_context,
+    shift_heading,
 )
 
 CFG = ScanContextConfig()
@@ -54,6 +55,18 @@ def test_rotation_is_recovered_by_the_column_shift():
     dist, shift = column_shift_distance(q, np.stack([scan_context(turned), scan_context(other)]))
     assert shift[0] == k
     assert dist[0] < 0.02 and dist[1] > 0.2
+
+
+@pytest.mark.parametrize("degrees", [30.0, -72.0, 174.0])
+def test_shift_heading_is_the_querys_heading_relative_to_the_candidate(degrees):
+    """The query's sensor turned by ``degrees`` from the candidate's (its points turned by
+    ``-degrees``): the best column shift gives that heading, to a sector (6 degrees)."""
+    scene = toy_scene(np.random.default_rng(1))
+    query = scan_context(rotate(scene, -np.radians(degrees)))
+    _, shift = column_shift_distance(query, scan_context(scene)[None])
+    heading = shift_heading(shift, CFG.sectors)[0]
+    assert -180.0 < heading <= 180.0
+    assert abs((heading - degrees + 180.0) % 360.0 - 180.0) <= 6.0
 
 
 def test_retrieval_finds_revisits_and_protocol_scores_them():

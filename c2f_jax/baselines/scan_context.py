@@ -74,6 +74,12 @@ def column_shift_distance(query: np.ndarray, cands: np.ndarray) -> tuple[np.ndar
     return dist[np.arange(len(c)), best], best
 
 
+def shift_heading(shift, sectors: int = ScanContextConfig.sectors) -> np.ndarray:
+    """Degrees in ``(-180, 180]``: the query's heading relative to the candidate (counter-clockwise
+    seen from above) that a best column ``shift`` of :func:`column_shift_distance` implies."""
+    return metrics.wrap_degrees(360.0 * np.asarray(shift, np.float64) / sectors)
+
+
 def retrieve(
     descs: np.ndarray, config: ScanContextConfig = ScanContextConfig(), progress: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
