@@ -130,6 +130,12 @@ flags.DEFINE_float(
     "cf: rank the verified candidates by tau minus this weight x their Scan Context distance to "
     "the query; 0: by tau alone (the paper). Default: RecognizerConfig's (0.7).",
 )
+flags.DEFINE_integer(
+    "verify_views",
+    None,
+    "cf: verify each candidate against only this many of the query's views, those whose headings "
+    "are nearest its Scan Context heading; 0: every view. Default: RecognizerConfig's (0).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

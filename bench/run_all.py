@@ -83,6 +83,8 @@ TURN_OPTIONS = {
     "(default: every 15 deg that is not a multiple of 45; none: off; write --align-yaws=none)",
     "context_weight": "rank the verified candidates by tau minus this weight x their Scan Context "
     "distance to the query (0: by tau, the paper)",
+    "verify_views": "verify each candidate against only this many query views, those whose "
+    "headings are nearest its Scan Context heading (0: every view)",
 }
 
 
@@ -120,7 +122,8 @@ def add_turn_options(parser: argparse.ArgumentParser) -> None:
         elif isinstance(default, float):
             parser.add_argument(flag, type=float, default=default, help=text)
         else:
-            parser.add_argument(flag, type=int, default=default, choices=TURNS, help=text)
+            choices = TURNS if name.endswith("_turns") else None
+            parser.add_argument(flag, type=int, default=default, choices=choices, help=text)
 
 
 def turn_settings(args) -> dict[str, Any]:

@@ -60,7 +60,8 @@ class EvalConfig:
     and verified; ``oblique``: degrees the query is also turned by for more verified views;
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
     ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment;
-    ``context_weight``: tau minus this times the Scan Context distance ranks (see
+    ``context_weight``: tau minus this times the Scan Context distance ranks; ``verify_views``:
+    query views verified per candidate, nearest its Scan Context heading (0: all; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -92,6 +93,7 @@ class EvalConfig:
     tie_peak_weight: float = RecognizerConfig.tie_peak_weight
     align_yaws: tuple[float, ...] = RecognizerConfig.align_yaws
     context_weight: float = RecognizerConfig.context_weight
+    verify_views: int = RecognizerConfig.verify_views
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -438,6 +440,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         tie_peak_weight=config.tie_peak_weight,
         align_yaws=config.align_yaws,
         context_weight=config.context_weight,
+        verify_views=config.verify_views,
     )
 
 

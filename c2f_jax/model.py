@@ -50,6 +50,7 @@ _JITTED: dict[str, tuple[str, ...]] = {
     "verify": (),
     "verify_turned": (),
     "verify_views": (),
+    "verify_pairs": (),
     "feature_mask": (),
 }
 
@@ -261,6 +262,29 @@ class Network:
             self._check(cand_feats, self.config.feature_shape, "cand_feats")
             cand_feats = self.apply_prepare_candidate(params, cand_feats)
         return jnp.stack([self.apply_verify(params, v, cand_feats)[0] for v in query_views])
+
+    def apply_verify_pairs(
+        self, params: Params, query_views: jax.Array, cand_feats, views: jax.Array
+    ) -> jax.Array:
+        """``[K, n]`` tau of each candidate against ``n`` of the query's views ``[T, h, w, C]``:
+        entry ``[k, j]`` verifies candidate ``k`` against view ``views[k, j]`` (``views``
+        ``[K, n]`` int), one ``vmap`` over the ``K n`` pairs; :meth:`apply_verify_views` at those
+        entries, at ``n / T`` of its cost."""
+        queries = self.apply_prepare_candidate(params, query_views)
+        if isinstance(cand_feats, overlap.Entry):
+            cands = compact.decompress(cand_feats)
+        else:
+            self._check(cand_feats, self.config.feature_shape, "cand_feats")
+            cands = self.apply_prepare_candidate(params, cand_feats)
+        count, per = views.shape
+        paired_q = jax.tree.map(lambda x: x[views.reshape(-1)], queries)
+        paired_c = jax.tree.map(lambda x: jnp.repeat(x, per, axis=0), cands)
+        ov, grid = params["overlap"], self.config.feature_shape[:2]
+        folded = overlap.fold(ov)
+        taus = jax.vmap(lambda q, c: overlap.pair_verify(ov, q, c, grid, folded)[0])(
+            paired_q, paired_c
+        )
+        return taus.reshape(count, per)
 
     apply_encoder = apply_encode
     apply_descriptor = apply_describe

@@ -97,7 +97,12 @@ class RecognizerConfig:
     query (:func:`~c2f_jax.baselines.scan_context.column_shift_distance`, in [0, 1], rotation
     invariant) is the score that ranks, is tie-broken and is accepted: hand-made evidence from
     the scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (of
-    its points, not the BEV); a query costs one describe of it and ``k`` distances."""
+    its points, not the BEV); a query costs one describe of it and ``k`` distances.
+    ``verify_views`` (``cf``; 0: every view, the default): verify each candidate against only
+    that many of the query's views, those whose :attr:`PlaceRecognizer.view_headings` are
+    nearest the candidate's Scan Context heading (its best column shift), so verification costs
+    ``verify_views / T`` of the ``T`` views' pairs; each scan then keeps its Scan Context even
+    with ``context_weight = 0``."""
 
     mode: str = "cf"
     k: int = 25
@@ -121,6 +126,7 @@ class RecognizerConfig:
     tie_peak_weight: float = 5.0
     align_yaws: tuple[float, ...] = ALIGN_YAWS
     context_weight: float = 0.7
+    verify_views: int = 0
 
     def __post_init__(self):
         for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
@@ -161,6 +167,11 @@ class RecognizerConfig:
                 f"tie_margin and tie_peak_weight must be >= 0 and tie_radius > 0, got "
                 f"{self.tie_margin}, {self.tie_peak_weight}, {self.tie_radius}"
             )
+        if self.verify_views < 0 or (self.verify_views and self.mode != "cf"):
+            raise ValueError(
+                f"verify_views must be >= 0 and needs mode 'cf', got {self.verify_views} "
+                f"in mode {self.mode!r}"
+            )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 
@@ -178,6 +189,11 @@ class RecognizerConfig:
     def fuses_context(self) -> bool:
         """Whether verified taus are fused with Scan Context (``cf`` with ``context_weight``)."""
         return self.mode == "cf" and self.context_weight > 0
+
+    @property
+    def uses_context(self) -> bool:
+        """Whether scans keep their Scan Context (to fuse it or to choose the verified views)."""
+        return self.fuses_context or (self.mode == "cf" and self.verify_views > 0)
 
     @property
     def depth(self) -> int:
@@ -313,6 +329,13 @@ def _kernels(network):
         taus = network.apply_verify_views(params, query_views, rows).T
         return jnp.where(idx[:, None] >= 0, taus, jnp.nan)
 
+    @jax.jit
+    def verify_pairs_at(params, query_views, entries, idx, views):
+        """``[K, n]`` tau of database row ``idx[k]`` against query view ``views[k, j]``."""
+        rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
+        taus = network.apply_verify_pairs(params, query_views, rows, views)
+        return jnp.where(idx[:, None] >= 0, taus, jnp.nan)
+
     @functools.partial(jax.jit, static_argnames="storage")
     def prepare(params, feat, storage):
         return compress(network.apply_prepare_candidate(params, feat), storage)
@@ -334,7 +357,7 @@ def _kernels(network):
         """:func:`~c2f_jax.alignment.phase_offsets` against the database rows ``idx``."""
         return alignment.phase_offsets(spectra, jnp.take(structures, idx, axis=0))
 
-    return select, verify_at, prepare, structure, structure_views, align_at
+    return select, verify_at, prepare, structure, structure_views, align_at, verify_pairs_at
 
 
 class PlaceRecognizer:
@@ -357,7 +380,7 @@ class PlaceRecognizer:
         self.model_config = network.config
         kernels = _kernels(network)
         self._select, self._verify_at, self._prepare = kernels[:3]
-        self._structure, self._structure_views, self._align_at = kernels[3:]
+        self._structure, self._structure_views, self._align_at, self._verify_pairs_at = kernels[3:]
         self._store = GrowingStore(max(config.initial_capacity, config.depth))
         pooled = self.model_config.descriptor.turns
         if pooled > 1 and config.describe_turns > 1:
@@ -407,6 +430,11 @@ class PlaceRecognizer:
         headings = [360.0 * t / turns for t in range(turns)] + [0.0] * shifts
         headings = np.array(headings + [-a for a in config.oblique])
         self._view_headings = metrics.wrap_degrees(headings)
+        if config.verify_views > len(headings):
+            raise ValueError(
+                f"verify_views={config.verify_views}: the query has only {len(headings)} "
+                f"verified views (verify_turns, shifts, oblique)"
+            )
 
     def __len__(self) -> int:
         return self._store.size
@@ -521,7 +549,7 @@ class PlaceRecognizer:
 
     def _with_context(self, scan, keys: dict, timings) -> dict:
         """``keys`` + ``"context"``, the scan's Scan Context ``[R, S]``, when fusing it."""
-        if not self.config.fuses_context:
+        if not self.config.uses_context:
             return keys
         points = np.asarray(getattr(scan, "points", scan))
         context = _timed(timings, "context", scan_context.scan_context, points)
@@ -578,18 +606,22 @@ class PlaceRecognizer:
                 extra = np.asarray(extra)
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
-            pool_views = self._verify(feat, pool, len(pool), timings)
+            if cfg.uses_context:
+                pool_context, pool_shifts = self._context_distances(keys["context"], pool, timings)
+                context_headings = scan_context.shift_heading(pool_shifts, keys["context"].shape[1])
+            if cfg.verify_views:
+                pool_views = self._verify_nearest(feat, pool, context_headings, timings)
+            else:
+                pool_views = self._verify(feat, pool, len(pool), timings)
             pool_taus, pool_headings = self._best_view(pool_views)
             taus[: cfg.k] = pool_taus[: cfg.k]
             view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
             view_taus[: cfg.k] = pool_views[: cfg.k]
             if cfg.fuses_context:
-                pool_context, pool_shifts = self._context_distances(keys["context"], pool, timings)
                 context, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
                 context[: cfg.k], shifts[: cfg.k] = pool_context[: cfg.k], pool_shifts[: cfg.k]
                 pool_taus = pool_taus - cfg.context_weight * pool_context
-                sectors = keys["context"].shape[1]
-                pool_headings = scan_context.shift_heading(pool_shifts, sectors)
+                pool_headings = context_headings
             if cfg.aligns:
                 order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
             else:
@@ -668,6 +700,26 @@ class PlaceRecognizer:
         return np.where(unverified, np.nan, taus), np.where(
             unverified, np.nan, self._view_headings[best]
         )
+
+    def _verify_nearest(self, feat, idx: np.ndarray, headings: np.ndarray, timings) -> np.ndarray:
+        """``[K, T]`` as :meth:`_verify`, each row ``idx[k]`` verified only against the
+        ``verify_views`` query views whose headings are nearest ``headings[k]`` (degrees; the
+        others ``nan``)."""
+        gap = np.abs(metrics.wrap_degrees(self._view_headings[None] - headings[:, None]))
+        views = np.argsort(np.nan_to_num(gap), axis=1, kind="stable")[:, : self.config.verify_views]
+        taus = _timed(
+            timings,
+            "verify",
+            self._verify_pairs_at,
+            self.params,
+            feat,
+            self._store.data["entry"],
+            jnp.asarray(idx, np.int32),
+            jnp.asarray(views, np.int32),
+        )
+        out = np.full((len(idx), len(self._view_headings)), np.nan)
+        np.put_along_axis(out, views, np.asarray(taus, np.float64), axis=1)
+        return out
 
     def _verify(self, feat, idx: np.ndarray, size: int, timings) -> np.ndarray:
         """``[K, T]`` overlap score of each of the query views ``feat`` ``[T, h, w, C]`` against

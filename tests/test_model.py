@@ -1,7 +1,11 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nets_helpers import random_bev, tiny_net, tiny_params
 
 from c2f_jax import compact
@@ -9,9 +13,14 @@ from c2f_jax.config import VoxelConfig, get_config
 from c2f_jax.model import Network
 
 
+@functools.lru_cache
+def _pair_feats():
+    return np.asarray(tiny_net().encode(tiny_params(), random_bev(4, seed=7)))
+
+
 @pytest.fixture(scope="module")
 def feats():
-    return np.asarray(tiny_net().encode(tiny_params(), random_bev(4, seed=7)))
+    return _pair_feats()
 
 
 @pytest.mark.parametrize("name", ["paper", "small", "tiny"])
@@ -66,6 +75,24 @@ def test_verify_prepared_entries_equal_raw_features_and_jit_equals_eager(feats):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(bf16[0], raw[0], atol=2e-2)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.lists(st.integers(0, 3), min_size=8, max_size=8))
+def test_verify_pairs_are_the_verify_views_at_those_views(views):
+    """Each pair ``[k, j]`` is the tau of view ``views[k, j]`` against candidate ``k``, from
+    raw features or prepared (compressed) entries alike."""
+    net, params = tiny_net(), tiny_params()
+    fs = _pair_feats()
+    every = np.asarray(net.verify_views(params, fs, fs)).T  # [K, T]
+    views = np.asarray(views, np.int32).reshape(4, 2)
+    want = np.take_along_axis(every, views, axis=1)
+    got = net.verify_pairs(params, fs, fs, views)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    entries = compact.compress(net.prepare_candidate(params, fs), "int8")
+    packed = net.verify_pairs(params, fs, entries, views)
+    np.testing.assert_allclose(packed, np.asarray(net.verify_views(params, fs, entries)).T[
+        np.arange(4)[:, None], views], atol=1e-5)  # fmt: skip
 
 
 def test_overlap_logits_agree_with_verify_maps(feats):

@@ -616,3 +616,39 @@ def test_headings_estimate_the_querys_turn_against_the_match():
         assert abs(metrics.wrap_degrees(r.headings[row] + turn)) <= 6.0
         assert np.isnan(r.headings).sum() == 0  # all 12 verified
         assert r.closure.heading == r.headings[0]
+
+
+def test_verify_views_verifies_each_candidate_against_the_views_nearest_its_heading():
+    """With ``verify_views = n`` each candidate's ``view_taus`` hold exactly ``n`` taus, those
+    of the views nearest its Scan Context heading, equal to the all-view recognizer's there;
+    the candidates and the Scan Context distances do not change."""
+    from c2f_jax.baselines import scan_context
+
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    base = RecognizerConfig(
+        mode="cf", k=8, num_ranked=8, exclude=0, shifts=(4.0,), oblique=(45.0, 135.0),
+        tie_margin=0.0, context_weight=0.5,
+    )  # fmt: skip
+    every = PlaceRecognizer(net, params, base)
+    nearest = PlaceRecognizer(net, params, dataclasses.replace(base, verify_views=2))
+    for rec in (every, nearest):
+        for cloud in clouds:
+            rec.add(cloud)
+    headings = every.view_headings
+    for q, turn in ((2, 0.0), (5, 100.0), (9, -40.0)):
+        query = _turned_points(clouds[q], turn)
+        a, b = every.query(query), nearest.query(query)
+        np.testing.assert_array_equal(a.candidates, b.candidates)
+        np.testing.assert_allclose(a.context_distances, b.context_distances)
+        rows = b.view_taus[: base.k]
+        assert (~np.isnan(rows)).sum(axis=1).tolist() == [2] * base.k
+        np.testing.assert_allclose(rows, np.where(np.isnan(rows), np.nan, a.view_taus[: base.k]),
+                                   atol=1e-5)  # fmt: skip
+        for row, heading in zip(rows, scan_context.shift_heading(b.context_shifts[: base.k])):
+            gap = np.abs(metrics.wrap_degrees(headings - heading))
+            assert gap[~np.isnan(row)].max() <= np.sort(gap)[1] + 1e-9
+    with pytest.raises(ValueError, match="verify_views"):
+        PlaceRecognizer(net, params, dataclasses.replace(base, verify_views=8))
+    with pytest.raises(ValueError, match="verify_views"):
+        RecognizerConfig(mode="ad", verify_views=2)

@@ -32,6 +32,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         tie_peak_weight=0.0,
         align_yaws=(),
         context_weight=0.0,
+        verify_views=0,
         render_workers=1,
         out=tmp_path,
     )
