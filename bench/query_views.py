@@ -2,8 +2,10 @@
 default views, tie-break (its structure views every 15 degrees) and Scan Context in the ranking,
 without Scan Context (``context_weight=0``, before the thirtieth session), with the tie-break's
 views at the quarter turns and oblique views only (``align_yaws=()``, before the twenty-ninth),
-with the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, without the
-tie-break, without the oblique views, and with the query as it is (the paper), in one run.
+with the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, each candidate
+verified against only the 4 or 3 query views nearest its Scan Context heading (``verify_views``),
+without the tie-break, without the oblique views, and with the query as it is (the paper), in
+one run.
 
     python bench/query_views.py                       # shipped weights, simulated 07
     python bench/query_views.py --database 200 --queries 40
@@ -37,6 +39,8 @@ SETTINGS = {
         "align_yaws": (),
         "context_weight": 0.0,
     },
+    "4 views per candidate, nearest its Scan Context heading": {"verify_views": 4},
+    "3 views per candidate, nearest its Scan Context heading": {"verify_views": 3},
     "no structure tie-break": {"tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
     "the paper (one view)": {

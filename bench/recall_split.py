@@ -79,7 +79,9 @@ def sequence_recall(
     queries = metrics.revisits(sequence.positions_2d, config.exclude, config.radius)
     start = time.perf_counter()
     record = run_sequence(recognizer, sequence, progress, queries=queries)
-    out = compute_metrics(record, sequence.positions_2d, config.radius, precision=False)
+    out = compute_metrics(
+        record, sequence.positions_2d, config.radius, precision=False, poses=sequence.poses
+    )
     out["scans"], out["wall_s"] = len(sequence), time.perf_counter() - start
     if run_dir is not None:
         write_rankings(run_dir, config, record)

@@ -262,9 +262,12 @@ def compute_metrics(
     positions_2d: np.ndarray,
     radius: float = metrics.RADIUS,
     precision: bool = True,
+    poses: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Recall@N, Recall@1%, PR figures for AD and this run's mode, the K ablation, and the
-    operating point (precision / recall of the accepted closures at the threshold).
+    """Recall@N, Recall@1%, PR figures for AD and this run's mode, the K ablation, the
+    operating point (precision / recall of the accepted closures at the threshold) and, with
+    ``poses`` and estimated headings, ``heading_error`` (:func:`~c2f_jax.metrics.heading_errors`
+    of the revisit queries ranked right).
 
     ``precision=False``: Recall and the K ablation only, for a run that searched only the
     queries with a revisit (``run_sequence(queries=...)``), where precision means nothing."""
@@ -284,6 +287,12 @@ def compute_metrics(
         ks = sorted({*metrics.ABLATION_KS, cfg.k})
         out["k_ablation"] = metrics.k_ablation(
             positions_2d, q, s["candidates"], s["taus"], ks, **kw
+        )
+    if poses is not None and "headings" in s:
+        right = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
+        right &= metrics.revisits(positions_2d, cfg.exclude, radius)[q]
+        out["heading_error"] = metrics.heading_errors(
+            poses, q, s["ranking"][:, 0], s["headings"][:, 0], right
         )
     if not precision:
         return out
@@ -474,7 +483,9 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
             f"{sequence.name}: no poses, so loop closures are written but no metrics", stacklevel=2
         )
     else:
-        result["metrics"] = compute_metrics(record, sequence.positions_2d, config.radius)
+        result["metrics"] = compute_metrics(
+            record, sequence.positions_2d, config.radius, poses=getattr(sequence, "poses", None)
+        )
         if baseline is not None:
             sc = baseline.metrics(sequence.positions_2d, config.radius)
             result["metrics"]["scan_context"] = sc

@@ -87,6 +87,35 @@ def wrap_degrees(degrees) -> np.ndarray:
     return 180.0 - (180.0 - np.asarray(degrees, np.float64)) % 360.0
 
 
+def relative_heading(poses: np.ndarray, queries, matches) -> np.ndarray:
+    """``[Q]`` degrees: the heading of each query's sensor relative to its match's (the yaw,
+    counter-clockwise about the match's sensor z axis, of the rotation from the query's frame
+    to the match's), from ``poses`` ``[N, 4, 4]`` sensor -> world in any world frame."""
+    rot = np.asarray(poses, np.float64)[:, :3, :3]
+    relative = np.einsum("nji,njk->nik", rot[np.asarray(matches)], rot[np.asarray(queries)])
+    return np.degrees(np.arctan2(relative[:, 1, 0], relative[:, 0, 0]))
+
+
+def heading_errors(
+    poses: np.ndarray, queries, matches, headings, correct: np.ndarray
+) -> dict[str, float | int]:
+    """Error of estimated ``headings`` ``[Q]`` (degrees) of the ``correct`` ``[Q]`` matches
+    against the poses: ``count``, ``median_deg``, ``p95_deg``, ``within_10_deg`` (fraction);
+    ``nan`` where no correct match has a heading."""
+    keep = np.asarray(correct, bool) & np.isfinite(headings)
+    true = relative_heading(poses, np.asarray(queries)[keep], np.asarray(matches)[keep])
+    error = np.abs(wrap_degrees(np.asarray(headings)[keep] - true))
+    if not len(error):
+        return {"count": 0, "median_deg": float("nan"), "p95_deg": float("nan"),
+                "within_10_deg": float("nan")}  # fmt: skip
+    return {
+        "count": int(len(error)),
+        "median_deg": float(np.median(error)),
+        "p95_deg": float(np.percentile(error, 95)),
+        "within_10_deg": float(np.mean(error <= 10.0)),
+    }
+
+
 def match_correct(
     positions_2d: np.ndarray, queries: np.ndarray, candidates: np.ndarray, radius: float = RADIUS
 ) -> np.ndarray:

@@ -108,6 +108,13 @@ def summary_table(name: str, result: dict[str, Any], runtime: list[dict[str, Any
             f"accepted at tau >= {op['threshold']}: {op['accepted']} ({op['true_positives']} true, "
             f"{op['false_positives']} false), precision {_fmt(op['precision']).strip()}%, recall {_fmt(op['recall']).strip()}%"
         )
+        if m.get("heading_error", {}).get("count"):
+            h = m["heading_error"]
+            lines.append(
+                f"heading of the {h['count']} right matches: error median {h['median_deg']:.1f} "
+                f"deg, 95th percentile {h['p95_deg']:.1f}, within 10 deg "
+                f"{_fmt(h['within_10_deg']).strip()}%"
+            )
         best = [(k, m[k]) for k in ("cf", "exhaustive") if k in m] or [("ad", m["ad"])]
         key, best_m = best[0]
         lines.append(

@@ -86,6 +86,11 @@ def test_metrics_match_the_rankings_on_disk(toy_run):
     assert set(m["cf"]["recall_at_n"]) == {str(n) for n in range(1, 26)}
     assert 0.0 <= m["cf"]["f1_max"] <= 1.0
     assert ranks["descriptors"].shape == (len(seq), 32)
+    heading = m["heading_error"]  # the revisit queries CF ranks right, each with a heading
+    right = metrics.match_correct(seq.positions_2d, ranks["queries"], ranks["ranking"][:, :1])
+    revisit = metrics.revisits(seq.positions_2d, 10)[ranks["queries"]]
+    assert heading["count"] == int((right[:, 0] & revisit).sum()) > 0
+    assert 0.0 <= heading["median_deg"] <= heading["p95_deg"] <= 180.0
     views = ranks["view_taus"]  # the recognizer's ten query views, the K verified filled
     assert views.shape == (*ranks["taus"].shape, 10) and views.dtype == np.float32
     np.testing.assert_allclose(views[:, :4].max(-1), ranks["taus"][:, :4], atol=1e-6)

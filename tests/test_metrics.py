@@ -146,3 +146,41 @@ def test_wrap_degrees_is_in_the_half_open_circle_and_congruent(degrees):
     wrapped = float(metrics.wrap_degrees(degrees))
     assert -180.0 < wrapped <= 180.0
     assert np.cos(np.radians(wrapped - degrees)) == pytest.approx(1.0, abs=1e-9)
+
+
+def _yawed(yaw_deg: float, world: np.ndarray, xyz=(0.0, 0.0, 0.0)) -> np.ndarray:
+    a = np.radians(yaw_deg)
+    pose = np.eye(4)
+    pose[:3, :3] = world @ np.array(
+        [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    )
+    pose[:3, 3] = xyz
+    return pose
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.floats(-180, 180), st.floats(-180, 180), st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi)
+)
+def test_relative_heading_is_the_yaw_difference_in_any_world_frame(yaw_q, yaw_m, tilt, roll):
+    """Sensor poses yawed by ``yaw_q`` / ``yaw_m`` about their own z, in a world frame rotated
+    arbitrarily (as KITTI's camera world, y down): the query's heading relative to the match
+    is ``yaw_q - yaw_m``."""
+    ct, st_, cr, sr = np.cos(tilt), np.sin(tilt), np.cos(roll), np.sin(roll)
+    world = np.array([[1, 0, 0], [0, ct, -st_], [0, st_, ct]]) @ np.array(
+        [[cr, 0, sr], [0, 1, 0], [-sr, 0, cr]]
+    )
+    poses = np.stack([_yawed(yaw_q, world, (3, 1, 2)), _yawed(yaw_m, world)])
+    got = metrics.relative_heading(poses, [0], [1])[0]
+    assert abs(metrics.wrap_degrees(got - (yaw_q - yaw_m))) < 1e-6
+
+
+def test_heading_errors_count_only_the_correct_matches_with_a_heading():
+    poses = np.stack([_yawed(y, np.eye(3)) for y in (0.0, 30.0, 90.0, -170.0)])
+    queries, matches = np.array([1, 2, 3, 3]), np.array([0, 0, 0, 2])
+    headings = np.array([28.0, 90.0, 171.0, np.nan])  # true: 30, 90, -170 (19 deg across 180), 100
+    out = metrics.heading_errors(poses, queries, matches, headings, np.array([1, 1, 1, 1], bool))
+    assert out["count"] == 3 and out["median_deg"] == pytest.approx(2.0)
+    assert out["within_10_deg"] == pytest.approx(2 / 3)
+    wrong = metrics.heading_errors(poses, queries, matches, headings, np.array([0, 0, 0, 1], bool))
+    assert wrong["count"] == 0 and np.isnan(wrong["median_deg"])
