@@ -227,8 +227,9 @@ class QueryResult:
     after ``verify_penalty``; :attr:`PlaceRecognizer.view_headings` the heading each view
     matches). ``headings`` ``[R]`` (``cf``, ``exhaustive``; along ``ranking``, ``nan`` where not
     verified): the query's estimated heading relative to each ranked scan (degrees,
-    counter-clockwise, in (-180, 180]), from its Scan Context shift when the recognizer fuses
-    Scan Context (6-degree sectors), else from the heading of its best view.
+    counter-clockwise, in (-180, 180]): the heading of its best verified view (45-degree
+    steps), refined, when scans keep their Scan Context, to the best column shift within 25
+    degrees of it (6-degree sectors; :func:`~c2f_jax.baselines.scan_context.heading_near`).
     """
 
     index: int
@@ -607,13 +608,19 @@ class PlaceRecognizer:
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
             if cfg.uses_context:
-                pool_context, pool_shifts = self._context_distances(keys["context"], pool, timings)
-                context_headings = scan_context.shift_heading(pool_shifts, keys["context"].shape[1])
+                curves = self._context_curves(keys["context"], pool, timings)
+                pool_shifts = np.argmin(np.nan_to_num(curves, nan=np.inf), axis=1)
+                pool_context = np.where(pool >= 0, np.min(curves, axis=1), np.nan)
+                pool_shifts = np.where(pool >= 0, pool_shifts, np.nan)
+                context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
             if cfg.verify_views:
                 pool_views = self._verify_nearest(feat, pool, context_headings, timings)
             else:
                 pool_views = self._verify(feat, pool, len(pool), timings)
             pool_taus, pool_headings = self._best_view(pool_views)
+            if cfg.uses_context:
+                refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
+                pool_headings = np.where(pool >= 0, refined, np.nan)
             taus[: cfg.k] = pool_taus[: cfg.k]
             view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
             view_taus[: cfg.k] = pool_views[: cfg.k]
@@ -621,7 +628,6 @@ class PlaceRecognizer:
                 context, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
                 context[: cfg.k], shifts[: cfg.k] = pool_context[: cfg.k], pool_shifts[: cfg.k]
                 pool_taus = pool_taus - cfg.context_weight * pool_context
-                pool_headings = context_headings
             if cfg.aligns:
                 order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
             else:
@@ -672,15 +678,14 @@ class PlaceRecognizer:
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
 
-    def _context_distances(self, context, pool: np.ndarray, timings):
-        """``([K], [K])`` Scan Context distance and best column shift of the query's ``context``
-        ``[R, S]`` to the database rows ``pool`` (``-1`` -> ``nan``)."""
+    def _context_curves(self, context, pool: np.ndarray, timings) -> np.ndarray:
+        """``[K, S]`` Scan Context distance of the query's ``context`` ``[R, S]`` to the
+        database rows ``pool`` at every column shift (``-1`` rows: ``nan``)."""
         start = time.perf_counter()
         rows = np.asarray(jnp.take(self._store.data["context"], np.maximum(pool, 0), axis=0))
-        distance, shift = scan_context.column_shift_distance(context, rows)
-        valid = pool >= 0
+        curves = np.where((pool >= 0)[:, None], scan_context.shift_distances(context, rows), np.nan)
         timings["context"] = timings.get("context", 0.0) + time.perf_counter() - start
-        return np.where(valid, distance, np.nan), np.where(valid, shift, np.nan)
+        return curves
 
     @property
     def view_headings(self) -> np.ndarray:

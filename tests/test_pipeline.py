@@ -587,7 +587,11 @@ def _turned_points(points: np.ndarray, degrees: float) -> np.ndarray:
 def test_headings_estimate_the_querys_turn_against_the_match():
     """The query is database scan 3 with its points turned by ``a`` (its sensor by ``-a``):
     the verified view that sees scan 3's own BEV is the one whose ``view_headings`` entry is
-    ``-a``, and with Scan Context fused the heading of scan 3 is ``-a`` to a sector."""
+    ``-a``. Without Scan Context a heading is its best view's; with it, the best column shift
+    within 25 degrees of that view's, so when the view is right (here: the one view verified,
+    nearest the Scan Context heading) the heading of scan 3 is ``-a`` to a sector."""
+    from c2f_jax.baselines import scan_context
+
     net, params = tiny_network()
     clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
     base = RecognizerConfig(
@@ -595,7 +599,8 @@ def test_headings_estimate_the_querys_turn_against_the_match():
         tie_margin=0.0, context_weight=0.0, threshold=-1.0,
     )  # fmt: skip
     by_views = PlaceRecognizer(net, params, base)
-    by_context = PlaceRecognizer(net, params, dataclasses.replace(base, context_weight=0.5))
+    fused = dataclasses.replace(base, context_weight=0.5, verify_views=1)
+    by_context = PlaceRecognizer(net, params, fused)
     headings = by_views.view_headings
     np.testing.assert_allclose(headings, [0, 90, 180, -90, 0, -45])
     own = net.encode(params, voxelize_scan(clouds[3], net.config.voxel)[None])[0]
@@ -610,12 +615,18 @@ def test_headings_estimate_the_querys_turn_against_the_match():
     view = int(np.flatnonzero(r.candidates == 3)[0])
     row = int(np.flatnonzero(r.ranking == 3)[0])
     assert r.headings[row] == headings[np.argmax(r.view_taus[view])]
-    for turn in (90.0, 30.0, -150.0):
-        r = by_context.query(_turned_points(clouds[3], turn))
+    contexts = np.stack([scan_context.scan_context(c) for c in clouds])
+    for turn in (90.0, 30.0, -160.0):
+        query = _turned_points(clouds[3], turn)
+        r = by_context.query(query)
         row = int(np.flatnonzero(r.ranking == 3)[0])
         assert abs(metrics.wrap_degrees(r.headings[row] + turn)) <= 6.0
         assert np.isnan(r.headings).sum() == 0  # all 12 verified
         assert r.closure.heading == r.headings[0]
+        curves = scan_context.shift_distances(scan_context.scan_context(query), contexts[r.ranking])
+        best = headings[np.nanargmax(r.view_taus, axis=1)]
+        order = [int(np.flatnonzero(r.candidates == j)[0]) for j in r.ranking]
+        np.testing.assert_allclose(r.headings, scan_context.heading_near(curves, best[order]))
 
 
 def test_verify_views_verifies_each_candidate_against_the_views_nearest_its_heading():

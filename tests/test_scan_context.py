@@ -9,9 +9,11 @@ from c2f_jax.baselines.scan_context import (
     ScanContextConfig,
     column_shift_distance,
     evaluate_descriptors,
+    heading_near,
     retrieve,
     ring_key,
     scan_context,
+    shift_distances,
     shift_heading,
 )
 
@@ -131,3 +133,15 @@ def test_baseline_ranks_as_deep_as_recall_at_one_percent():
     positions = np.stack([np.arange(n) * 3.0, np.zeros(n)], axis=1)
     baseline.metrics(positions, radius=10.0)
     assert depths == [4]
+
+
+def test_heading_near_takes_the_best_shift_near_the_coarse_heading():
+    """Two minima 180 degrees apart (a street alike both ways): the coarse heading picks its
+    own; without one (``nan``) the best of the circle."""
+    curve = np.ones((2, 60))
+    curve[:, 5], curve[:, 35] = 0.3, 0.2  # 30 and 210 (= -150) degrees
+    got = heading_near(curve, [40.0, np.nan])
+    np.testing.assert_allclose(got, [30.0, -150.0])
+    np.testing.assert_allclose(heading_near(curve, [-170.0, 10.0], window=25.0), [-150.0, 30.0])
+    d, s = column_shift_distance(np.ones((20, 60)), np.ones((1, 20, 60)))
+    np.testing.assert_allclose(shift_distances(np.ones((20, 60)), np.ones((1, 20, 60)))[0, s], d)

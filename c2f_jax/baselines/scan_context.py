@@ -50,13 +50,10 @@ def ring_key(desc: np.ndarray) -> np.ndarray:
     return np.asarray(desc).mean(axis=-1)
 
 
-def column_shift_distance(query: np.ndarray, cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Scan Context distance of ``query`` ``[R, S]`` to each of ``cands`` ``[K, R, S]``.
-
-    Returns ``(distance [K], shift [K])``: ``1 - mean cosine`` over sector columns that are
-    non-empty in both, at the best cyclic shift ``s`` (query column ``a`` vs candidate
-    ``(a + s) % S``); 1.0 where no columns overlap.
-    """
+def shift_distances(query: np.ndarray, cands: np.ndarray) -> np.ndarray:
+    """``[K, S]`` Scan Context distance of ``query`` ``[R, S]`` to each of ``cands``
+    ``[K, R, S]`` at every cyclic shift ``s`` (query column ``a`` vs candidate ``(a + s) % S``):
+    ``1 - mean cosine`` over sector columns non-empty in both; 1.0 where none overlap."""
     q = np.asarray(query, np.float64)
     c = np.asarray(cands, np.float64)
     sectors = q.shape[1]
@@ -69,15 +66,34 @@ def column_shift_distance(query: np.ndarray, cands: np.ndarray) -> tuple[np.ndar
     sims = np.where(both, cos, 0.0)[:, a, shift]  # [K, s, a]
     counts = both[:, a, shift].sum(-1)
     mean = np.where(counts > 0, sims.sum(-1) / np.maximum(counts, 1), 0.0)
-    dist = 1.0 - mean
+    return 1.0 - mean
+
+
+def column_shift_distance(query: np.ndarray, cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scan Context distance of ``query`` ``[R, S]`` to each of ``cands`` ``[K, R, S]``:
+    ``(distance [K], shift [K])``, the smallest of :func:`shift_distances` and its shift."""
+    dist = shift_distances(query, cands)
     best = np.argmin(dist, axis=1)
-    return dist[np.arange(len(c)), best], best
+    return dist[np.arange(len(dist)), best], best
 
 
 def shift_heading(shift, sectors: int = ScanContextConfig.sectors) -> np.ndarray:
     """Degrees in ``(-180, 180]``: the query's heading relative to the candidate (counter-clockwise
     seen from above) that a best column ``shift`` of :func:`column_shift_distance` implies."""
     return metrics.wrap_degrees(360.0 * np.asarray(shift, np.float64) / sectors)
+
+
+def heading_near(distances: np.ndarray, around, window: float = 25.0) -> np.ndarray:
+    """``[K]`` degrees: the heading (:func:`shift_heading`) of the best shift of each row of
+    :func:`shift_distances` ``[K, S]`` among those within ``window`` degrees of ``around``
+    ``[K]`` (a coarse heading, e.g. the best verified view's; ``nan``: every shift). A street
+    that looks alike both ways can put the best shift of the whole circle 180 degrees off."""
+    distances = np.asarray(distances, np.float64)
+    headings = shift_heading(np.arange(distances.shape[1]), distances.shape[1])
+    around = np.asarray(around, np.float64)[:, None]
+    near = np.abs(metrics.wrap_degrees(headings[None] - around)) <= window
+    near |= np.isnan(around)
+    return headings[np.argmin(np.where(near, distances, np.inf), axis=1)]
 
 
 def retrieve(
