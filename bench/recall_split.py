@@ -114,6 +114,17 @@ def table(runs: dict[str, dict]) -> str:
         lines.append(f"| {name} | {m['ad']['num_revisits']} | " + " | ".join(cells) + " |")
     means = [f"{100 * np.mean([get(m) for m in runs.values()]):.1f}" for get in cols.values()]
     lines.append("| mean | | " + " | ".join(means) + " |")
+    headed = {n: m["heading_error"] for n, m in runs.items() if m.get("heading_error")}
+    if headed:
+        cells = [
+            f"{n} {h['median_deg']:.1f} / {h['p95_deg']:.1f} / {100 * h['within_10_deg']:.1f}"
+            for n, h in headed.items()
+            if h["count"]
+        ]
+        lines.append(
+            "\nheading of the right CF matches, error median / 95th percentile (deg) / % within "
+            "10 deg: " + "; ".join(cells)
+        )
     return "\n".join(lines)
 
 

@@ -62,6 +62,8 @@ def test_recall_equals_the_full_evaluation(tmp_path):
     np.testing.assert_array_equal(list(fast["k_ablation"].values()), list(ablation.values()))
     assert "operating_point" not in fast
     assert "| mean |" in recall_split.table({"toy": fast})
+    assert fast["heading_error"] == full["metrics"]["heading_error"]  # the same right matches
+    assert "heading of the right CF matches" in recall_split.table({"toy": fast})
 
     saved = json.loads((tmp_path / "split" / "toy" / "config.json").read_text())
     assert saved["eval"]["k"] == 4 and saved["recognizer"]["verify_turns"] == 4
