@@ -231,11 +231,7 @@ class Network:
         """
         ov = params["overlap"]
         query = self.apply_prepare_candidate(params, query_feat)
-        if isinstance(cand_feats, overlap.Entry):
-            cands = compact.decompress(cand_feats)
-        else:
-            self._check(cand_feats, self.config.feature_shape, "cand_feats")
-            cands = self.apply_prepare_candidate(params, cand_feats)
+        cands = self._candidate_entries(params, cand_feats)
         folded, grid = overlap.fold(ov), self.config.feature_shape[:2]
         return jax.vmap(lambda c: overlap.pair_verify(ov, query, c, grid, folded))(cands)
 
@@ -269,13 +265,9 @@ class Network:
         """``[K, n]`` tau of each candidate against ``n`` of the query's views ``[T, h, w, C]``:
         entry ``[k, j]`` verifies candidate ``k`` against view ``views[k, j]`` (``views``
         ``[K, n]`` int), one ``vmap`` over the ``K n`` pairs; :meth:`apply_verify_views` at those
-        entries, at ``n / T`` of its cost."""
+        entries, with ``n / T`` of its pairs."""
         queries = self.apply_prepare_candidate(params, query_views)
-        if isinstance(cand_feats, overlap.Entry):
-            cands = compact.decompress(cand_feats)
-        else:
-            self._check(cand_feats, self.config.feature_shape, "cand_feats")
-            cands = self.apply_prepare_candidate(params, cand_feats)
+        cands = self._candidate_entries(params, cand_feats)
         count, per = views.shape
         paired_q = jax.tree.map(lambda x: x[views.reshape(-1)], queries)
         paired_c = jax.tree.map(lambda x: jnp.repeat(x, per, axis=0), cands)
@@ -288,6 +280,13 @@ class Network:
 
     apply_encoder = apply_encode
     apply_descriptor = apply_describe
+
+    def _candidate_entries(self, params: Params, cand_feats) -> overlap.Entry:
+        """Float32 entries of candidates given as features or (compressed) entries."""
+        if isinstance(cand_feats, overlap.Entry):
+            return compact.decompress(cand_feats)
+        self._check(cand_feats, self.config.feature_shape, "cand_feats")
+        return self.apply_prepare_candidate(params, cand_feats)
 
     def _check(self, x, shape, what: str, batched: bool = True):
         want = (x.ndim == len(shape) + 1) if batched else (x.ndim == len(shape))
