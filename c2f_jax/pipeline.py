@@ -608,10 +608,9 @@ class PlaceRecognizer:
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
             if cfg.uses_context:
-                curves = self._context_curves(keys["context"], pool, timings)
-                pool_shifts = np.argmin(np.nan_to_num(curves, nan=np.inf), axis=1)
-                pool_context = np.where(pool >= 0, np.min(curves, axis=1), np.nan)
-                pool_shifts = np.where(pool >= 0, pool_shifts, np.nan)
+                curves, pool_context, pool_shifts = self._context_curves(
+                    keys["context"], pool, timings
+                )
                 context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
             if cfg.verify_views:
                 pool_views = self._verify_nearest(feat, pool, context_headings, timings)
@@ -678,14 +677,20 @@ class PlaceRecognizer:
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
 
-    def _context_curves(self, context, pool: np.ndarray, timings) -> np.ndarray:
-        """``[K, S]`` Scan Context distance of the query's ``context`` ``[R, S]`` to the
-        database rows ``pool`` at every column shift (``-1`` rows: ``nan``)."""
+    def _context_curves(self, context, pool: np.ndarray, timings):
+        """Scan Context of the query (``context`` ``[R, S]``) against the database rows
+        ``pool`` ``[K]``: ``(distance at every column shift [K, S], the smallest [K], its shift
+        [K])``, ``nan`` where ``pool < 0``."""
         start = time.perf_counter()
         rows = np.asarray(jnp.take(self._store.data["context"], np.maximum(pool, 0), axis=0))
-        curves = np.where((pool >= 0)[:, None], scan_context.shift_distances(context, rows), np.nan)
+        curves = scan_context.shift_distances(context, rows)
+        shifts = np.argmin(curves, axis=1)
+        valid = pool >= 0
+        distances = np.where(valid, curves[np.arange(len(pool)), shifts], np.nan)
+        shifts = np.where(valid, shifts, np.nan)
+        curves = np.where(valid[:, None], curves, np.nan)
         timings["context"] = timings.get("context", 0.0) + time.perf_counter() - start
-        return curves
+        return curves, distances, shifts
 
     @property
     def view_headings(self) -> np.ndarray:
