@@ -288,16 +288,14 @@ def compute_metrics(
         out["k_ablation"] = metrics.k_ablation(
             positions_2d, q, s["candidates"], s["taus"], ks, **kw
         )
+    has = metrics.revisits(positions_2d, cfg.exclude, radius)[q]
+    correct = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
     if poses is not None and "headings" in s:
-        right = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
-        right &= metrics.revisits(positions_2d, cfg.exclude, radius)[q]
         out["heading_error"] = metrics.heading_errors(
-            poses, q, s["ranking"][:, 0], s["headings"][:, 0], right
+            poses, q, s["ranking"][:, 0], s["headings"][:, 0], correct & has
         )
     if not precision:
         return out
-    has = metrics.revisits(positions_2d, cfg.exclude, radius)[q]
-    correct = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
     tp = int((s["accepted"] & correct).sum())
     accepted = int(s["accepted"].sum())
     out["operating_point"] = {

@@ -259,9 +259,7 @@ class QueryResult:
     def closure(self) -> LoopClosure | None:
         if not self.accepted:
             return None
-        heading = float("nan")
-        if self.headings is not None:
-            heading = float(self.headings[0])
+        heading = float("nan") if self.headings is None else float(self.headings[0])
         return LoopClosure(self.index, self.match, self.score, heading)
 
 
