@@ -141,6 +141,9 @@ flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")
 flags.DEFINE_bool("plots", True, "Write the PNG figures.")
 flags.DEFINE_bool("scan_context", True, "Also run the Scan Context baseline (needs poses).")
+flags.DEFINE_bool(
+    "save_map", False, "Also save the database as map.npz in the run folder (PlaceRecognizer.load)."
+)
 
 
 def main(argv):

@@ -51,6 +51,8 @@ class EvalConfig:
     ``stride``: every stride-th scan; default :data:`DEMO_STRIDE` for ``sim``, else 1.
     ``sequence``: default per dataset (:data:`DEFAULT_SEQUENCE`; ``folder``: the root itself).
     ``scan_context``: also run the Scan Context baseline (needs poses) for the table.
+    ``save_map``: also save the recognizer's database as ``map.npz`` in the run folder
+    (:meth:`~c2f_jax.pipeline.PlaceRecognizer.load` reads it; :mod:`c2f_jax.maps`).
     ``verify_turns``: views of the query the overlap head verifies; ``describe_turns``: views
     whose descriptors are summed into each scan's descriptor; ``union_turns``: also verify the
     top ``k`` of the descriptor summed over that many views; ``select_turns``: query views whose
@@ -99,6 +101,7 @@ class EvalConfig:
     plots: bool = True
     progress: bool = True
     scan_context: bool = True
+    save_map: bool = False
 
     def resolved(self) -> EvalConfig:
         """Defaults that depend on other fields filled in."""
@@ -499,4 +502,6 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
     from c2f_jax.report import write_results
 
     folder = write_results(config, record, sequence, net.config, result)
+    if config.save_map:
+        recognizer.save(folder / "map.npz")
     return folder, result

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -302,6 +303,20 @@ class GrowingStore:
         self.size += 1
         return self.size - 1
 
+    def restore(self, rows, size: int) -> None:
+        """Replace the contents with ``rows`` (a pytree of ``[size, ...]`` arrays), padded to a
+        capacity that doubles from the initial one, as appending them one by one would."""
+        capacity = self._initial
+        while capacity < size:
+            capacity *= 2
+
+        def pad(leaf):
+            return jnp.concatenate(
+                [leaf, jnp.zeros((capacity - size, *leaf.shape[1:]), leaf.dtype)]
+            )
+
+        self.data, self.size = jax.tree.map(pad, rows), size
+
 
 def _timed(timings: dict[str, float], stage: str, fn, *args):
     start = time.perf_counter()
@@ -369,7 +384,8 @@ class PlaceRecognizer:
     ``add`` inserts without searching, ``query`` searches without inserting; ``process`` does
     both (query against ``[0, len - exclude)``, then insert), embedding the scan once. The
     database keeps per scan its descriptor ``[D]`` and its verify-ready overlap entry
-    (``Network.prepare_candidate``, stored as ``config.storage``).
+    (``Network.prepare_candidate``, stored as ``config.storage``); ``save`` / ``load`` write it
+    to one file and read it back (:mod:`c2f_jax.maps`).
     """
 
     def __init__(self, network, params, config: RecognizerConfig = RecognizerConfig()):
@@ -502,6 +518,20 @@ class PlaceRecognizer:
         if not len(bevs):
             return jnp.zeros((0, *self.model_config.feature_shape), jnp.float32)
         return _timed(timings, "encode", self.network.encode, self.params, bevs)
+
+    def save(self, path) -> Path:
+        """Write the database to ``path`` (:func:`c2f_jax.maps.save_map`)."""
+        from c2f_jax.maps import save_map
+
+        return save_map(self, path)
+
+    @classmethod
+    def load(cls, path, network, params, config: RecognizerConfig | None = None):
+        """A recognizer holding the map saved at ``path`` (:func:`c2f_jax.maps.load_map`;
+        ``config``: the saved one if ``None``)."""
+        from c2f_jax.maps import load_map
+
+        return load_map(path, network, params, config)
 
     def add(self, scan) -> int:
         """Insert a scan without searching; returns its database index. Encodes only the views
