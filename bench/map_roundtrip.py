@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from query_views import add_sequence_options, weights_and_sequence
 from tqdm import tqdm
 
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
@@ -31,35 +32,24 @@ def same_answer(a, b) -> bool:
     return all(np.array_equal(x, y, equal_nan=True) for x, y in pairs)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--checkpoint", default="small")
-    parser.add_argument("--sequence", default="07")
-    parser.add_argument("--database", type=int, default=700)
-    parser.add_argument("--storage", default=RecognizerConfig.storage)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--radius", type=float, default=10.0)
-    args = parser.parse_args()
-    from c2f_jax.evaluation import EvalConfig, load_model, load_sequence
-
-    config = EvalConfig(checkpoint=args.checkpoint, sequence=args.sequence, stride=1).resolved()
-    net, params = load_model(config)
-    seq = load_sequence(config)
+def roundtrip(
+    net, params, seq, database: int, config: RecognizerConfig, repeats: int = 1, radius=10.0
+) -> dict:
+    """The map of ``seq``'s first ``database`` scans saved and loaded ``repeats`` times:
+    ``{"megabytes", "save_s", "load_s"}`` (medians), and over the later scans with a place of
+    the map within ``radius`` m, ``"queries"``, ``"same"`` (answered alike by both) and
+    ``"right"`` (the loaded map's first match within ``radius``)."""
     pos = np.asarray(seq.positions_2d)
-    mapped = pos[: args.database]
-    later = np.arange(args.database, len(seq))
-    near = np.linalg.norm(pos[later, None] - mapped[None], axis=-1).min(axis=1) < args.radius
-    queries = later[near]
-    recognizer_config = dataclasses.replace(RecognizerConfig(), storage=args.storage)
-    built = PlaceRecognizer(net, params, recognizer_config)
-    for i in tqdm(range(args.database), desc="map", unit="scan"):
+    later = np.arange(database, len(seq))
+    gaps = np.linalg.norm(pos[later, None] - pos[None, :database], axis=-1).min(axis=1)
+    queries = later[gaps < radius]
+    built = PlaceRecognizer(net, params, config)
+    for i in tqdm(range(database), desc="map", unit="scan"):
         built.add(seq[i])
+    saves, loads = [], []
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "map.npz"
-        saves, loads = [], []
-        for _ in range(args.repeats):
+        for _ in range(repeats):
             start = time.perf_counter()
             built.save(path)
             saves.append(time.perf_counter() - start)
@@ -69,18 +59,40 @@ def main() -> None:
         megabytes = path.stat().st_size / 1e6
     same = right = 0
     for i in tqdm(queries, desc="queries", unit="scan"):
-        scan = seq[int(i)]
-        a, b = built.query(scan, exclude=0), loaded.query(scan, exclude=0)
+        a, b = built.query(seq[int(i)], exclude=0), loaded.query(seq[int(i)], exclude=0)
         same += same_answer(a, b)
-        right += bool(np.linalg.norm(pos[b.match] - pos[i]) < args.radius)
-    print(f"{seq.name}: map of {args.database} scans, storage {args.storage}")
-    print(f"file {megabytes:.1f} MB ({1e3 * megabytes / args.database:.1f} kB per scan)")
-    print(
-        f"save {np.median(saves):.2f} s, load {np.median(loads):.2f} s (median of {args.repeats})"
+        right += bool(np.linalg.norm(pos[b.match] - pos[i]) < radius)
+    return {
+        "megabytes": megabytes,
+        "save_s": float(np.median(saves)),
+        "load_s": float(np.median(loads)),
+        "queries": len(queries),
+        "same": same,
+        "right": right,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    print(f"same answer from the loaded map for {same} of {len(queries)} queries")
+    add_sequence_options(parser, database=700)
+    parser.add_argument("--storage", default=RecognizerConfig.storage)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--radius", type=float, default=10.0)
+    args = parser.parse_args()
+    net, params, seq = weights_and_sequence(args)
+    config = dataclasses.replace(RecognizerConfig(), storage=args.storage)
+    out = roundtrip(net, params, seq, args.database, config, args.repeats, args.radius)
+    n = out["queries"]
+    print(f"{seq.name}: map of {args.database} scans, storage {args.storage}")
     print(
-        f"Recall@1 of the loaded map: {right} of {len(queries)} ({100 * right / max(1, len(queries)):.1f} %)"
+        f"file {out['megabytes']:.1f} MB ({1e3 * out['megabytes'] / args.database:.1f} kB per scan)"
+    )
+    print(f"save {out['save_s']:.2f} s, load {out['load_s']:.2f} s (median of {args.repeats})")
+    print(f"same answer from the loaded map for {out['same']} of {n} queries")
+    print(
+        f"Recall@1 of the loaded map: {out['right']} of {n} ({100 * out['right'] / max(1, n):.1f} %)"
     )
 
 

@@ -75,20 +75,29 @@ def time_queries(net, params, database, queries, changes: dict, k: int = 25) -> 
     }
 
 
+def add_sequence_options(parser: argparse.ArgumentParser, database: int) -> None:
+    """``--checkpoint``, ``--sequence`` (simulated) and ``--database`` (its first scans)."""
+    parser.add_argument("--checkpoint", default="small")
+    parser.add_argument("--sequence", default="07")
+    parser.add_argument("--database", type=int, default=database)
+
+
+def weights_and_sequence(args: argparse.Namespace):
+    """``(net, params, sequence)`` of :func:`add_sequence_options`' flags (every scan)."""
+    from c2f_jax.evaluation import EvalConfig, load_model, load_sequence
+
+    config = EvalConfig(checkpoint=args.checkpoint, sequence=args.sequence, stride=1).resolved()
+    return (*load_model(config), load_sequence(config))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--checkpoint", default="small")
-    parser.add_argument("--sequence", default="07")
-    parser.add_argument("--database", type=int, default=100)
+    add_sequence_options(parser, database=100)
     parser.add_argument("--queries", type=int, default=30)
     args = parser.parse_args()
-    from c2f_jax.evaluation import EvalConfig, load_model, load_sequence
-
-    config = EvalConfig(checkpoint=args.checkpoint, sequence=args.sequence, stride=1).resolved()
-    net, params = load_model(config)
-    seq = load_sequence(config)
+    net, params, seq = weights_and_sequence(args)
     scans = [seq[i] for i in range(args.database + args.queries)]
     database, queries = scans[: args.database], scans[args.database :]
     rows = {name: time_queries(net, params, database, queries, c) for name, c in SETTINGS.items()}
