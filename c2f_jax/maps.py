@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 FORMAT = "c2f-jax-map/1"
+_META_KEYS = ("size", "model", "params", "recognizer", "dtypes")
 
 
 class MapError(ValueError):
@@ -107,6 +108,11 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         found = meta.get("format") if isinstance(meta, dict) else None
         raise MapError(f"{path}: map format {found!r}, this version reads {FORMAT!r}")
+    lacking = [key for key in _META_KEYS if key not in meta]
+    if lacking or any(not name.startswith("db/") for name in arrays):
+        raise MapError(
+            f"{path}: a damaged map (its record lacks {lacking} or it holds other arrays)"
+        )
     return meta, arrays
 
 
@@ -117,7 +123,10 @@ def _config(path: Path, saved: dict[str, Any]) -> RecognizerConfig:
     unknown = sorted(set(saved) - known)
     if unknown:
         raise MapError(f"{path}: recognizer config fields this version does not know: {unknown}")
-    return RecognizerConfig(**saved)
+    try:
+        return RecognizerConfig(**saved)
+    except (TypeError, ValueError) as err:
+        raise MapError(f"{path}: its recognizer config is not valid: {err}") from err
 
 
 def _template(recognizer: PlaceRecognizer) -> dict[str, Any]:

@@ -138,3 +138,27 @@ def test_an_evaluation_saves_its_map_when_asked(tmp_path):
     loaded = PlaceRecognizer.load(folder / "map.npz", net, params)
     assert len(loaded) == len(seq)
     assert loaded.config == evaluation.recognizer_config(config, len(seq))
+
+
+def test_a_map_with_a_config_this_version_cannot_use_is_refused(tmp_path):
+    import json
+
+    net, params = tiny_network()
+    path = built(**BARE).save(tmp_path / "town.npz")
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    for changes, message in (
+        ({"mode": "fast"}, r"town\.npz: its recognizer config is not valid: mode must be one of"),
+        ({"novelty": 1}, r"town\.npz: recognizer config fields this version does not know"),
+    ):
+        changed = {**meta, "recognizer": {**meta["recognizer"], **changes}}
+        np.savez(path, **{**arrays, "meta": np.asarray(json.dumps(changed))})
+        with pytest.raises(maps.MapError, match=message):
+            PlaceRecognizer.load(path, net, params)
+    np.savez(path, **{**arrays, "meta": np.asarray(json.dumps({**meta, "format": "other/9"}))})
+    with pytest.raises(maps.MapError, match=r"town\.npz: map format 'other/9'"):
+        PlaceRecognizer.load(path, net, params)
+    np.savez(path, **{**arrays, "meta": np.asarray(json.dumps({"format": maps.FORMAT}))})
+    with pytest.raises(maps.MapError, match=r"town\.npz: a damaged map .*'size'"):
+        PlaceRecognizer.load(path, net, params)
