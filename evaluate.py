@@ -167,6 +167,8 @@ def main(argv):
         sys.exit(f"evaluate.py: {err}")
     print(summary_table(folder.name, result, result["runtime"]))
     print(f"results: {folder}")
+    if config.save_map:
+        print(f"map: {folder / 'map.npz'} (c2f_jax.PlaceRecognizer.load reads it)")
 
 
 if __name__ == "__main__":
