@@ -50,13 +50,13 @@ def params_fingerprint(params: Any) -> str:
     return digest.hexdigest()[:16]
 
 
-def _leaf_names(key: str, rows: Any) -> list[str]:
-    return [f"db/{key}/{i}" for i in range(len(jax.tree.leaves(rows)))]
+def _leaf_names(key: str, count: int) -> list[str]:
+    return [f"db/{key}/{i}" for i in range(count)]
 
 
 def _to_file(array: np.ndarray) -> np.ndarray:
     """Arrays numpy cannot name (bfloat16) are stored as their unsigned-integer bits."""
-    if array.dtype.kind == "V" or array.dtype == jnp.bfloat16:
+    if array.dtype.kind == "V":
         return array.view(np.dtype(f"uint{8 * array.dtype.itemsize}"))
     return array
 
@@ -69,7 +69,8 @@ def save_map(recognizer: PlaceRecognizer, path: str | os.PathLike) -> Path:
         raise MapError(f"{path}: the recognizer holds no scans; add some before saving a map")
     arrays, dtypes = {}, {}
     for key, rows in store.data.items():
-        for name, leaf in zip(_leaf_names(key, rows), jax.tree.leaves(rows), strict=True):
+        leaves = jax.tree.leaves(rows)
+        for name, leaf in zip(_leaf_names(key, len(leaves)), leaves, strict=True):
             array = np.asarray(leaf[: store.size])
             dtypes[name] = str(array.dtype)
             arrays[name] = _to_file(array)
@@ -172,8 +173,11 @@ def load_map(
     size, rows = int(meta["size"]), {}
     for key, template in templates.items():
         wanted = [(np.dtype(t.dtype), t.shape[1:]) for t in jax.tree.leaves(template)]
-        names = sorted((n for n in arrays if n.split("/")[1] == key), key=_leaf_order)
-        stored = [(np.dtype(meta["dtypes"].get(n, "V")), arrays[n].shape[1:]) for n in names]
+        names = _leaf_names(key, sum(n.split("/")[1] == key for n in arrays))
+        stored = [
+            (np.dtype(meta["dtypes"].get(n, "V")), arrays[n].shape[1:] if n in arrays else None)
+            for n in names
+        ]
         if stored != wanted:
             raise MapError(
                 f"{path}: {key!r} is stored per scan as {_describe(stored)}, this config stores "
@@ -187,12 +191,8 @@ def load_map(
     return recognizer
 
 
-def _leaf_order(name: str) -> int:
-    return int(name.rsplit("/", 1)[1])
-
-
-def _describe(leaves: list[tuple[np.dtype, tuple[int, ...]]]) -> str:
-    return ", ".join(f"{dtype}{list(shape)}" for dtype, shape in leaves)
+def _describe(leaves: list[tuple[np.dtype, tuple[int, ...] | None]]) -> str:
+    return ", ".join(f"{dtype}{'?' if shape is None else list(shape)}" for dtype, shape in leaves)
 
 
 def _differences(saved: dict[str, Any], config: RecognizerConfig) -> str:
