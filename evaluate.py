@@ -136,6 +136,19 @@ flags.DEFINE_integer(
     "cf: verify each candidate against only this many of the query's views, those whose headings "
     "are nearest its Scan Context heading; 0: every view. Default: RecognizerConfig's (0).",
 )
+flags.DEFINE_integer(
+    "select_context_extra",
+    None,
+    "cf: the descriptor's first k candidates and this many more are ordered by descriptor "
+    "distance + --select_context_weight x Scan Context distance, and the first k of that order "
+    "are verified; 0: the descriptor's first k (the paper). Default: RecognizerConfig's (10).",
+)
+flags.DEFINE_float(
+    "select_context_weight",
+    None,
+    "The Scan Context distance's weight in --select_context_extra. Default: RecognizerConfig's "
+    "(2).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

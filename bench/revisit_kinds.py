@@ -33,6 +33,18 @@ from c2f_jax import metrics
 KINDS = ("same", "crossing", "reverse")
 
 
+def verified_right(positions: np.ndarray, rankings: dict, radius: float, k: int) -> np.ndarray:
+    """``[Q]`` whether a candidate CF verified is right: those with a tau (the first ``k``,
+    or the ``k`` chosen with ``select_context_extra``), the first ``k`` if none has one."""
+    queries = np.asarray(rankings["queries"])
+    right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
+    taus = np.asarray(rankings["taus"]) if "taus" in rankings else np.full(right.shape, np.nan)
+    reach = ~np.isnan(taus)
+    if not reach.any():
+        reach[:, :k] = True
+    return (right & reach).any(axis=1)
+
+
 def kind_labels(distance: np.ndarray, turn: np.ndarray, far: float) -> np.ndarray:
     """``[N]`` labels ``"<kind> <near|far>"`` (``""`` where there is no revisit)."""
     kind = np.where(turn < 30, "same", np.where(turn > 150, "reverse", "crossing"))
@@ -48,6 +60,7 @@ def split_hits(
     labels = kind_labels(distance, turn, far)
     queries = np.asarray(rankings["queries"])
     right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
+    reached = verified_right(positions, rankings, radius, k)
     first = metrics.match_correct(
         positions, queries, np.asarray(rankings["ranking"])[:, :1], radius
     )
@@ -56,7 +69,7 @@ def split_hits(
         if labels[q]:
             hits = out.setdefault(str(labels[q]), {"AD": [], "top-K": [], "CF": []})
             hits["AD"].append(bool(right[row, 0]))
-            hits["top-K"].append(bool(right[row, :k].any()))
+            hits["top-K"].append(bool(reached[row]))
             hits["CF"].append(bool(first[row, 0]))
     return out
 
@@ -68,10 +81,9 @@ def verification_misses(positions: np.ndarray, rankings: dict, radius: float, k:
     """Metres from each query to the place CF ranked first, over the queries whose ``k``
     candidates hold a right place (within ``radius``) but whose first ranked is not one."""
     queries = np.asarray(rankings["queries"])
-    right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
     first = np.asarray(rankings["ranking"])[:, 0]
     first_right = metrics.match_correct(positions, queries, first[:, None], radius)[:, 0]
-    missed = right[:, :k].any(axis=1) & ~first_right
+    missed = verified_right(positions, rankings, radius, k) & ~first_right
     return np.linalg.norm(positions[first[missed]] - positions[queries[missed]], axis=1)
 
 
@@ -84,10 +96,10 @@ def candidate_misses(
     ``radius``)}``."""
     distance, turn = metrics.revisit_geometry(positions, exclude, radius)
     queries = np.asarray(rankings["queries"])
-    right = metrics.match_correct(positions, queries, np.asarray(rankings["candidates"]), radius)
+    reached = verified_right(positions, rankings, radius, k)
     out = []
     for row, q in enumerate(queries):
-        if not np.isfinite(distance[q]) or right[row, :k].any():
+        if not np.isfinite(distance[q]) or reached[row]:
             continue
         d = np.linalg.norm(positions[: q - exclude] - positions[q], axis=1)
         j = int(np.argmin(d))
@@ -133,6 +145,17 @@ def run_sequence(folder: Path):
     names = {f.name for f in dataclasses.fields(EvalConfig)}
     config = EvalConfig(**{k: v for k, v in saved.items() if k in names}).resolved()
     return load_sequence(config), saved
+
+
+def first_k_verified(folder: Path, saved: dict) -> None:
+    """Refuse a run whose verified candidates are not its first ``k`` (``select_context_extra``),
+    for the tools that re-rank those columns."""
+    if saved.get("select_context_extra"):
+        raise SystemExit(
+            f"{folder}: its candidates were re-ranked with Scan Context before verification "
+            f"(select_context_extra={saved['select_context_extra']}), so its verified ones are "
+            f"not the first k={saved['k']} this tool reads; use a run with --select-context-extra 0"
+        )
 
 
 def run_positions(folder: Path) -> tuple[np.ndarray, dict]:

@@ -85,6 +85,10 @@ TURN_OPTIONS = {
     "distance to the query (0: by tau, the paper)",
     "verify_views": "verify each candidate against only this many query views, those whose "
     "headings are nearest its Scan Context heading (0: every view)",
+    "select_context_extra": "the descriptor's first K and this many more ordered by descriptor "
+    "distance + --select-context-weight x Scan Context distance, the first K of that verified "
+    "(0: off, the paper)",
+    "select_context_weight": "the Scan Context distance's weight in --select-context-extra",
 }
 
 

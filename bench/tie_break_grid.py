@@ -116,6 +116,9 @@ def run_arrays(
     folder: Path, sequence, saved: dict, voxel: VoxelConfig, yaws=None, context: bool = False
 ) -> dict:
     """:func:`load_run` of a run over ``sequence`` (given, e.g. one not in the registry)."""
+    from revisit_kinds import first_k_verified
+
+    first_k_verified(folder, saved)
     k = saved["k"]
     with np.load(folder / "rankings.npz") as f:
         queries, cands, taus, ranking = (f[n] for n in ("queries", "candidates", "taus", "ranking"))

@@ -64,9 +64,10 @@ def tie_break(taus: np.ndarray, key: np.ndarray, delta: float) -> np.ndarray:
 
 def run_headroom(folder: Path, deltas=DELTAS, phase: bool = True) -> dict[str, float]:
     """Recall@1 of each re-ranking (see the module doc) over the revisit queries of one run."""
-    from revisit_kinds import run_positions
+    from revisit_kinds import first_k_verified, run_positions
 
     positions, saved = run_positions(folder)
+    first_k_verified(folder, saved)
     with np.load(folder / "rankings.npz") as f:
         queries, cands, taus = f["queries"], f["candidates"][:, : saved["k"]], f["taus"]
     taus = taus[:, : saved["k"]]

@@ -23,7 +23,7 @@ from c2f_jax.voxelize import pad_points, voxelize, voxelize_scan, voxelize_shift
 _LAZY = {
     "load_pretrained": ("c2f_jax.training.checkpointing", "load_pretrained"),
     "PlaceRecognizer": ("c2f_jax.pipeline", "PlaceRecognizer"),
-    "RecognizerConfig": ("c2f_jax.pipeline", "RecognizerConfig"),
+    "RecognizerConfig": ("c2f_jax.recognizer_config", "RecognizerConfig"),
 }
 
 __all__ = [

@@ -63,7 +63,9 @@ class EvalConfig:
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
     ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment;
     ``context_weight``: tau minus this times the Scan Context distance ranks; ``verify_views``:
-    query views verified per candidate, nearest its Scan Context heading (0: all; see
+    query views verified per candidate, nearest its Scan Context heading (0: all);
+    ``select_context_extra`` / ``select_context_weight``: the descriptor's first ``k`` and that
+    many more re-ranked with the weighted Scan Context distance, the first ``k`` verified (0: off; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -96,6 +98,8 @@ class EvalConfig:
     align_yaws: tuple[float, ...] = RecognizerConfig.align_yaws
     context_weight: float = RecognizerConfig.context_weight
     verify_views: int = RecognizerConfig.verify_views
+    select_context_extra: int = RecognizerConfig.select_context_extra
+    select_context_weight: float = RecognizerConfig.select_context_weight
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -287,10 +291,11 @@ def compute_metrics(
         out[cfg.mode] = metrics.place_recognition_metrics(
             positions_2d, q, s["ranking"], cf_scores, **kw
         )
-        ks = sorted({*metrics.ABLATION_KS, cfg.k})
-        out["k_ablation"] = metrics.k_ablation(
-            positions_2d, q, s["candidates"], s["taus"], ks, **kw
-        )
+        if not cfg.reranks_context:  # else the verified ones are not the first k
+            ks = sorted({*metrics.ABLATION_KS, cfg.k})
+            out["k_ablation"] = metrics.k_ablation(
+                positions_2d, q, s["candidates"], s["taus"], ks, **kw
+            )
     has = metrics.revisits(positions_2d, cfg.exclude, radius)[q]
     correct = metrics.match_correct(positions_2d, q, s["ranking"][:, :1], radius)[:, 0]
     if poses is not None and "headings" in s:
@@ -451,6 +456,8 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         align_yaws=config.align_yaws,
         context_weight=config.context_weight,
         verify_views=config.verify_views,
+        select_context_extra=config.select_context_extra,
+        select_context_weight=config.select_context_weight,
     )
 
 

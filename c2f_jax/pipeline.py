@@ -23,183 +23,16 @@ import numpy as np
 
 from c2f_jax import alignment, metrics
 from c2f_jax.baselines import scan_context
-from c2f_jax.compact import FORMATS as STORAGE_FORMATS
 from c2f_jax.compact import compress
-from c2f_jax.config import TURNS
+from c2f_jax.recognizer_config import ALIGN_YAWS, MODES, RecognizerConfig
 from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
-MODES = ("ad", "cf", "exhaustive")
+__all__ = [
+    "ALIGN_YAWS", "MODES", "STAGES", "GrowingStore", "LoopClosure", "PlaceRecognizer",
+    "QueryResult", "RecognizerConfig", "context_order", "descriptor_similarity",
+]  # fmt: skip
+
 STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "context", "prepare")
-
-ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 headings between views
-
-
-@dataclass(frozen=True)
-class RecognizerConfig:
-    """``k``: candidates verified in ``cf``; ``num_ranked``: descriptor candidates kept per query
-    (Recall@N depth, >= ``k``); ``threshold``: accept a loop when its score >= threshold;
-    ``chunk``: pairs per verification call in ``exhaustive``; ``storage``: dtype of the stored
-    overlap entries (``float32``, ``bfloat16``, ``int8``; see :mod:`c2f_jax.compact`);
-    ``verify_turns``: verify the query as it is and turned by 180 degrees (2), by every quarter
-    turn (4) or only as it is (1, the paper), keeping each candidate's best tau. The overlap
-    head is not rotation-equivariant, so a reverse revisit is only recognised against the
-    turned query; each turn costs one more encoder pass and ``k`` more pair verifications.
-    ``describe_turns``: the descriptor of every scan is the normalized sum of the descriptors of
-    the scan as it is and turned by 180 degrees (2), by every quarter turn (4), or of the scan
-    alone (1, the paper); see :meth:`~c2f_jax.model.Network.apply_describe_turned`. It shares
-    the encoder passes of ``verify_turns`` (the larger of the two is run).
-    ``union_turns`` (``cf``; 1: off, the paper): every scan also keeps the descriptor summed over
-    that many turned views, and the query verifies the top ``k`` of both descriptors (the
-    second list without the scans already in the first), so up to ``2 k`` pairs. ``candidates``,
-    ``distances`` and ``taus`` of a result stay those of the first descriptor.
-    ``select_turns`` (default 4; 1: the paper): the query is described as it is and turned by
-    180 degrees (2) or by every quarter turn (4), and a database scan's distance is the smallest
-    over those views, ``turn_penalty`` added for a turned one
-    (:func:`~c2f_jax.retrieval.turned_distance`): crossings and reverse revisits are found by a
-    turned view. The database is unchanged and the views are those ``verify_turns`` encodes, so
-    it costs only the views' descriptors. It compares per-view descriptors, so it needs
-    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass 1).
-    ``verify_penalty`` (default 0: off): subtracted from the tau of every verified view turned
-    across the query's road (by 90 or 270 degrees, the oblique views; not the 180 degree turn
-    of reverse revisits nor the shifted views) before each candidate keeps its best, so such a
-    view wins only by that margin.
-    ``shifts`` (metres, default ``(-4, 4)``; ``()``: the paper): the query is also voxelized as
-    seen from its sensor moved that far along its own x axis (back, forward), heading
-    unchanged. Those views' descriptors join the selection (no penalty) and the overlap head
-    verifies them too (each candidate keeps its best tau over all the query's views), so a
-    database scan a few metres behind or ahead on the same road, which the descriptor and the
-    head place far apart, is compared from nearly its own viewpoint. Each shift costs one
-    voxelization, encoder pass and descriptor and ``k`` more pair verifications; it needs
-    ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``).
-    ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is
-    also voxelized turned by each of these angles (its points rotated about the sensor, not the
-    grid), and the overlap head verifies those views too (not the selection): crossings of
-    roads that meet at angles between the quarter turns. Each costs one voxelization, encoder pass and ``k`` pair verifications.
-    ``select_oblique`` (default True since the thirteenth session; False: the twelfth's): the
-    oblique views' descriptors also join the selection, ``turn_penalty`` added, as the turned
-    ones do (four more descriptors per query); it needs ``describe_turns = 1`` and a
-    descriptor config that pools no turns.
-    ``tie_margin`` (``cf``; default 0.1; 0: off, the paper) and ``tie_radius`` (metres, default
-    10): among the candidates whose tau is within ``tie_margin`` of the best, those whose
-    structure a phase correlation aligns with the query's within ``tie_radius`` come first
-    (:mod:`~c2f_jax.alignment`): tau is nearly flat along a road. ``tie_peak_weight`` (default
-    5; 0: by tau): those aligned ties are ordered by ``tau + tie_peak_weight * peak``, the
-    correlation's peak (sharp for a place seen again, weaker for a look-alike street).
-    ``align_yaws`` (degrees, default :data:`ALIGN_YAWS`, every 15 degrees that is not a
-    multiple of 45, since the twenty-ninth session; ``()``: the twenty-seventh's): more query
-    views for the tie-break alone, the query voxelized turned by each angle (beside its quarter
-    turns and oblique views), so the peak of a place seen at a heading between those is
-    measured near its own; each costs one voxelization and, per near tie, one inverse FFT.
-    ``ranking_scores`` stay the scores (taus, or fused as below), so they need not decrease along
-    the ranking. Each database scan keeps a 2 KB structure image; a query costs a few
-    milliseconds per near tie (at most eight).
-    ``context_weight`` (``cf``; default 0.7 since the thirtieth session; 0: off, the paper):
-    each verified candidate's tau minus this weight times its Scan Context distance to the
-    query (:func:`~c2f_jax.baselines.scan_context.column_shift_distance`, in [0, 1], rotation
-    invariant) is the score that ranks, is tie-broken and is accepted: hand-made evidence from
-    the scans' raw points beside the learned overlap. Each scan keeps a 4.8 KB Scan Context (of
-    its points, not the BEV); a query costs one describe of it and ``k`` distances.
-    ``verify_views`` (``cf``; 0: every view, the default): verify each candidate against only
-    that many of the query's views, those whose :attr:`PlaceRecognizer.view_headings` are
-    nearest the candidate's Scan Context heading (its best column shift), so verification costs
-    ``verify_views / T`` of the ``T`` views' pairs; each scan then keeps its Scan Context even
-    with ``context_weight = 0``."""
-
-    mode: str = "cf"
-    k: int = 25
-    num_ranked: int = 25
-    exclude: int = 50
-    threshold: float = 0.5
-    initial_capacity: int = 256
-    chunk: int = 32
-    storage: str = "float32"
-    verify_turns: int = 4
-    describe_turns: int = 1
-    union_turns: int = 1
-    select_turns: int = 4
-    turn_penalty: float = 0.05
-    verify_penalty: float = 0.0
-    shifts: tuple[float, ...] = (-4.0, 4.0)
-    oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
-    select_oblique: bool = True
-    tie_margin: float = 0.1
-    tie_radius: float = 10.0
-    tie_peak_weight: float = 5.0
-    align_yaws: tuple[float, ...] = ALIGN_YAWS
-    context_weight: float = 0.7
-    verify_views: int = 0
-
-    def __post_init__(self):
-        for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
-            given = getattr(self, name)
-            values = tuple(float(v) for v in np.atleast_1d(np.asarray(given, np.float64)))
-            if not all(np.isfinite(values)):
-                raise ValueError(f"{name} must be finite {unit}, got {given}")
-            object.__setattr__(self, name, values)
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.k < 1 or self.num_ranked < 1 or self.exclude < 0 or self.chunk < 1:
-            raise ValueError(f"k, num_ranked, chunk must be >= 1 and exclude >= 0: {self}")
-        if self.initial_capacity < 1:
-            raise ValueError(f"initial_capacity must be >= 1, got {self.initial_capacity}")
-        for name in ("verify_turns", "describe_turns", "union_turns", "select_turns"):
-            if getattr(self, name) not in TURNS:
-                raise ValueError(f"{name} must be one of {TURNS}, got {getattr(self, name)}")
-        if self.select_turns > 1 and self.describe_turns > 1:
-            raise ValueError(
-                f"select_turns={self.select_turns} compares the descriptors of single views: "
-                f"describe_turns={self.describe_turns} needs select_turns=1"
-            )
-        if self.shifts and self.describe_turns > 1:
-            raise ValueError(
-                f"shifts={self.shifts} compares the descriptors of single views: "
-                f"describe_turns={self.describe_turns} needs shifts=()"
-            )
-        if self.selects_oblique and self.describe_turns > 1:
-            raise ValueError(
-                f"select_oblique compares the descriptors of single views: "
-                f"describe_turns={self.describe_turns} needs select_oblique=False"
-            )
-        for name in ("turn_penalty", "verify_penalty", "context_weight"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not (self.tie_margin >= 0 and self.tie_radius > 0 and self.tie_peak_weight >= 0):
-            raise ValueError(
-                f"tie_margin and tie_peak_weight must be >= 0 and tie_radius > 0, got "
-                f"{self.tie_margin}, {self.tie_peak_weight}, {self.tie_radius}"
-            )
-        if self.verify_views < 0 or (self.verify_views and self.mode != "cf"):
-            raise ValueError(
-                f"verify_views must be >= 0 and needs mode 'cf', got {self.verify_views} "
-                f"in mode {self.mode!r}"
-            )
-        if self.storage not in STORAGE_FORMATS:
-            raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
-
-    @property
-    def selects_oblique(self) -> bool:
-        """Whether oblique views join the selection (``select_oblique`` and any ``oblique``)."""
-        return self.select_oblique and bool(self.oblique)
-
-    @property
-    def aligns(self) -> bool:
-        """Whether near ties are broken by structure alignment (``cf`` with ``tie_margin > 0``)."""
-        return self.mode == "cf" and self.tie_margin > 0
-
-    @property
-    def fuses_context(self) -> bool:
-        """Whether verified taus are fused with Scan Context (``cf`` with ``context_weight``)."""
-        return self.mode == "cf" and self.context_weight > 0
-
-    @property
-    def uses_context(self) -> bool:
-        """Whether scans keep their Scan Context (to fuse it or to choose the verified views)."""
-        return self.fuses_context or (self.mode == "cf" and self.verify_views > 0)
-
-    @property
-    def depth(self) -> int:
-        """Descriptor candidates retrieved per query: enough for Recall@N and for ``k``."""
-        return max(self.num_ranked, self.k)
 
 
 @dataclass(frozen=True)
@@ -262,6 +95,13 @@ class QueryResult:
             return None
         heading = float("nan") if self.headings is None else float(self.headings[0])
         return LoopClosure(self.index, self.match, self.score, heading)
+
+
+def context_order(distances, context_distances, weight: float) -> np.ndarray:
+    """``[M]`` order of candidates by descriptor distance + ``weight`` x Scan Context distance
+    (both ``[M]``; ``nan``, a padded candidate, last), ties kept in descriptor order."""
+    fused = np.asarray(distances, np.float64) + weight * np.asarray(context_distances, np.float64)
+    return np.argsort(np.nan_to_num(fused, nan=np.inf), kind="stable")
 
 
 def descriptor_similarity(distance):
@@ -388,7 +228,8 @@ class PlaceRecognizer:
     to one file and read it back (:mod:`c2f_jax.maps`).
     """
 
-    def __init__(self, network, params, config: RecognizerConfig = RecognizerConfig()):
+    def __init__(self, network, params, config: RecognizerConfig | None = None):
+        config = RecognizerConfig() if config is None else config
         self.network = network
         self.params = params
         self.config = config
@@ -627,7 +468,13 @@ class PlaceRecognizer:
         if cfg.mode == "ad":
             ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
         elif cfg.mode == "cf":
-            pool = idx[: cfg.k]
+            at = np.arange(cfg.k)  # the verified candidates' positions in ``idx``
+            if cfg.reranks_context:
+                reach = idx[: cfg.k + cfg.select_context_extra]
+                reach_context = self._context_curves(keys["context"], reach, timings)
+                at = context_order(dist[: len(reach)], reach_context[1], cfg.select_context_weight)
+                at = at[: cfg.k]
+            pool = idx[at]
             if "union" in keys:
                 extra = _timed(
                     timings, "select", self._select, keys["union"], db["union"], num_database, cfg.k
@@ -635,7 +482,13 @@ class PlaceRecognizer:
                 extra = np.asarray(extra)
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
                 pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
-            if cfg.uses_context:
+            if cfg.reranks_context:
+                chosen = [part[at] for part in reach_context]
+                if len(pool) > cfg.k:  # the union's candidates
+                    more = self._context_curves(keys["context"], pool[cfg.k :], timings)
+                    chosen = [np.concatenate(pair) for pair in zip(chosen, more)]
+                curves, pool_context, pool_shifts = chosen
+            elif cfg.uses_context:
                 curves, pool_context, pool_shifts = self._context_curves(
                     keys["context"], pool, timings
                 )
@@ -648,19 +501,19 @@ class PlaceRecognizer:
             if cfg.uses_context:
                 refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
                 pool_headings = np.where(pool >= 0, refined, np.nan)
-            taus[: cfg.k] = pool_taus[: cfg.k]
+            taus[at] = pool_taus[: cfg.k]
             view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
-            view_taus[: cfg.k] = pool_views[: cfg.k]
+            view_taus[at] = pool_views[: cfg.k]
             if cfg.fuses_context:
                 context, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
-                context[: cfg.k], shifts[: cfg.k] = pool_context[: cfg.k], pool_shifts[: cfg.k]
+                context[at], shifts[at] = pool_context[: cfg.k], pool_shifts[: cfg.k]
                 pool_taus = pool_taus - cfg.context_weight * pool_context
             if cfg.aligns:
                 order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
             else:
                 order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
             order = order[pool[order] >= 0]
-            rest = idx[cfg.k :][(idx[cfg.k :] >= 0) & ~np.isin(idx[cfg.k :], pool)]
+            rest = idx[(idx >= 0) & ~np.isin(idx, pool)]
             pad = max(0, len(idx) - len(order) - len(rest))
             ranking = np.concatenate([pool[order], rest, np.full(pad, -1)])[: len(idx)]
             tail = np.full(len(rest) + pad, np.nan)

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from c2f_jax import metrics
 
@@ -108,3 +109,20 @@ def test_candidate_misses_name_the_nearest_database_scan():
     assert reverse["positives"] == 19  # first-leg scans 40-58 lie within 10 m of (49, 3)
     rows = revisit_kinds.format_candidate_misses("toy", misses)
     assert len(rows) == len(misses) and "101 scans back" in rows[misses.index(reverse)]
+
+
+def test_the_ceiling_counts_the_verified_candidates_where_taus_mark_them():
+    """With taus stored, a right candidate counts only where it was verified (a re-ranked
+    selection may verify one beyond the first ``k``); without taus, the first ``k``."""
+    pos = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0], [0.5, 0.0]])
+    rankings = {"queries": np.array([3, 3]), "candidates": np.array([[1, 2, 0], [1, 2, 0]])}
+    assert not revisit_kinds.verified_right(pos, rankings, 10.0, k=2).any()
+    taus = np.array([[0.9, np.nan, 0.1], [0.9, 0.2, np.nan]])
+    got = revisit_kinds.verified_right(pos, {**rankings, "taus": taus}, 10.0, k=2)
+    assert got.tolist() == [True, False]
+
+
+def test_tools_reading_the_first_k_columns_refuse_a_re_ranked_run(tmp_path):
+    revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 0})
+    with pytest.raises(SystemExit, match="select_context_extra=35"):
+        revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 35})

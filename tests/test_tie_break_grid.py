@@ -31,6 +31,7 @@ def toy_run(tmp_path_factory, request):
         tie_margin=0.3,
         tie_peak_weight=5.0,
         context_weight=request.param,
+        select_context_extra=0,  # the tool reads the first k candidates
         plots=False,
         scan_context=False,
     )
