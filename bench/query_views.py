@@ -1,6 +1,7 @@
 """What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
-default views, tie-break (its structure views every 15 degrees) and Scan Context in the ranking,
-without Scan Context (``context_weight=0``, before the thirtieth session), with the tie-break's
+default views, tie-break (its structure views every 15 degrees) and Scan Context in the selection
+and the ranking, with Scan Context in the ranking only (``select_context_extra=0``, before the
+thirty-third session), without it (``context_weight=0`` too, before the thirtieth), with the tie-break's
 views at the quarter turns and oblique views only (``align_yaws=()``, before the twenty-ninth),
 with the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, each candidate
 verified against only the 4 or 3 query views nearest its Scan Context heading (``verify_views``),
@@ -28,16 +29,19 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 SETTINGS = {
     "defaults": {},
-    "no Scan Context in the ranking (before)": {"context_weight": 0.0},
+    "Scan Context in the ranking only (before)": {"select_context_extra": 0},
+    "no Scan Context (before)": {"context_weight": 0.0, "select_context_extra": 0},
     "tie-break views at the quarter turns and oblique views only (before)": {
         "align_yaws": (),
         "context_weight": 0.0,
+        "select_context_extra": 0,
     },
     "tie-break by tau, margin 0.05 (before)": {
         "tie_margin": 0.05,
         "tie_peak_weight": 0.0,
         "align_yaws": (),
         "context_weight": 0.0,
+        "select_context_extra": 0,
     },
     "4 views per candidate, nearest its Scan Context heading": {"verify_views": 4},
     "3 views per candidate, nearest its Scan Context heading": {"verify_views": 3},
@@ -50,6 +54,7 @@ SETTINGS = {
         "oblique": (),
         "tie_margin": 0.0,
         "context_weight": 0.0,
+        "select_context_extra": 0,
     },
 }
 

@@ -52,7 +52,10 @@ MODULES = (
     ("Pairwise Overlap Estimation (per pair)", "Pairwise overlap estimation (per pair)"),
     ("Pairwise Overlap Estimation (K pairs, per query)", "Pairwise overlap estimation (per query)"),
     ("Structure alignment of near ties (ours)", "Structure alignment of near ties (per query)"),
-    ("Scan Context in the ranking (ours)", "Scan Context in the ranking (per query)"),
+    (
+        "Scan Context in the selection and ranking (ours)",
+        "Scan Context in the selection and ranking (per query)",
+    ),
     ("Total per scan (without loading)", "Total per scan (without loading)"),
 )
 

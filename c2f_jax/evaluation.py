@@ -232,7 +232,7 @@ RUNTIME_LABELS = {
     "select": "Affinity-based candidate selection",
     "verify": "Pairwise overlap estimation (per query)",
     "align": "Structure alignment of near ties (per query)",
-    "context": "Scan Context in the ranking (per query)",
+    "context": "Scan Context in the selection and ranking (per query)",
     "prepare": "Overlap entry of the new scan (database side)",
 }
 

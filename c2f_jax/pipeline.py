@@ -492,8 +492,8 @@ class PlaceRecognizer:
                 curves, pool_context, pool_shifts = self._context_curves(
                     keys["context"], pool, timings
                 )
-                context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
             if cfg.verify_views:
+                context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
                 pool_views = self._verify_nearest(feat, pool, context_headings, timings)
             else:
                 pool_views = self._verify(feat, pool, len(pool), timings)

@@ -27,12 +27,17 @@ def toy_run(tmp_path_factory):
     """One online loop by hand, then evaluate() at the median top-1 score as threshold."""
     seq = ToySequence()
     net, params = tiny_network()
-    rec = PlaceRecognizer(net, params, RecognizerConfig(mode="cf", k=4, num_ranked=25, exclude=10))
+    plain = dict(select_context_extra=0)  # the first k verified, so Table III applies
+    rec = PlaceRecognizer(
+        net, params, RecognizerConfig(mode="cf", k=4, num_ranked=25, exclude=10, **plain)
+    )
     online = [rec.process(seq[i]) for i in range(len(seq))]
     threshold = float(np.median([r.score for r in online if r.num_database]))
     tmp = tmp_path_factory.mktemp("eval")
     with pytest.warns(UserWarning, match="untrained"):
-        folder, result = evaluation.evaluate(toy_config(tmp, threshold=threshold), sequence=seq)
+        folder, result = evaluation.evaluate(
+            toy_config(tmp, threshold=threshold, **plain), sequence=seq
+        )
     closures = [
         (r.index, r.match, r.score, r.headings[0])
         for r in online
@@ -116,6 +121,23 @@ def test_closures_csv_equals_the_online_loop(toy_run):
         dist = np.linalg.norm(seq.positions_2d[query] - seq.positions_2d[match])
         assert float(row["distance"]) == pytest.approx(dist, abs=1e-3)
         assert int(row["correct"]) == int(dist <= 10.0)
+
+
+def test_a_run_re_ranked_with_scan_context_has_no_k_ablation(tmp_path):
+    """With the default ``select_context_extra`` the verified candidates are not the first K,
+    so no K ablation is written; CF's figures are still those of the rankings on disk."""
+    seq = ToySequence()
+    with pytest.warns(UserWarning, match="untrained"):
+        folder, result = evaluation.evaluate(toy_config(tmp_path, plots=False), sequence=seq)
+    assert evaluation.EvalConfig().select_context_extra > 0
+    assert "k_ablation" not in result["metrics"]
+    ranks = np.load(folder / "rankings.npz")
+    verified = (~np.isnan(ranks["taus"])).sum(axis=1)
+    assert verified.max() == 4 and (~np.isnan(ranks["taus"][:, 4:])).any()  # beyond the first k
+    redo = metrics.place_recognition_metrics(
+        seq.positions_2d, ranks["queries"], ranks["ranking"], exclude=10
+    )
+    assert result["metrics"]["cf"]["recall_at_1"] == pytest.approx(redo["recall_at_1"])
 
 
 def test_runtime_table_and_summary(toy_run):

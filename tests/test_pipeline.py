@@ -11,10 +11,17 @@ from toyseq import ToySequence, tiny_network
 from c2f_jax import metrics
 from c2f_jax.descriptor import quarter_turns
 from c2f_jax.model import Network
-from c2f_jax.pipeline import GrowingStore, PlaceRecognizer, RecognizerConfig
+from c2f_jax.pipeline import GrowingStore, PlaceRecognizer
+from c2f_jax.pipeline import RecognizerConfig as _RecognizerConfig
 from c2f_jax.voxelize import voxelize_scan
 
 EXCLUDE = 10
+
+
+def RecognizerConfig(**settings) -> _RecognizerConfig:  # noqa: N802
+    """The recognizer's config with the descriptor's first ``k`` verified (no Scan Context in
+    the selection; ``tests/test_select_context.py`` tests that), unless ``settings`` say."""
+    return _RecognizerConfig(**{"select_context_extra": 0, **settings})
 
 
 @functools.lru_cache

@@ -22,5 +22,6 @@ def test_each_setting_times_the_stages_it_runs():
     for row in rows.values():
         assert row["ms"] > 0 and {"encode", "select", "verify"} <= set(row["stages"])
     assert "context" in rows["defaults"]["stages"]
-    assert "context" not in rows["no Scan Context in the ranking (before)"]["stages"]
+    assert "context" not in rows["no Scan Context (before)"]["stages"]
+    assert "context" in rows["Scan Context in the ranking only (before)"]["stages"]
     assert "align" not in rows["no structure tie-break"]["stages"]

@@ -45,9 +45,14 @@ def test_searching_only_revisits_keeps_their_results():
     np.testing.assert_allclose(part.descriptors, full.descriptors, rtol=1e-5, atol=1e-6)
 
 
-def test_recall_equals_the_full_evaluation(tmp_path):
+@pytest.mark.parametrize("extra", [0, 10])
+def test_recall_equals_the_full_evaluation(tmp_path, extra):
+    """Also with Scan Context in the selection (``select_context_extra``), which writes no K
+    ablation."""
     seq = ToySequence()
-    config = toy_eval_config(tmp_path, plots=False, scan_context=False, **TURNED)
+    config = toy_eval_config(
+        tmp_path, plots=False, scan_context=False, select_context_extra=extra, **TURNED
+    )
     with pytest.warns(UserWarning, match="untrained"):
         folder, full = evaluation.evaluate(config, sequence=seq)
         fast = recall_split.sequence_recall(
@@ -57,9 +62,11 @@ def test_recall_equals_the_full_evaluation(tmp_path):
         for key in ("num_revisits", "recall_at_n", "recall_at_1", "recall_at_1pct"):
             assert fast[mode][key] == full["metrics"][mode][key], (mode, key)
         assert "f1_max" not in fast[mode]
-    ablation = full["metrics"]["k_ablation"]
-    assert fast["k_ablation"].keys() == ablation.keys()
-    np.testing.assert_array_equal(list(fast["k_ablation"].values()), list(ablation.values()))
+    assert ("k_ablation" in fast) == ("k_ablation" in full["metrics"]) == (extra == 0)
+    if extra == 0:
+        ablation = full["metrics"]["k_ablation"]
+        assert fast["k_ablation"].keys() == ablation.keys()
+        np.testing.assert_array_equal(list(fast["k_ablation"].values()), list(ablation.values()))
     assert "operating_point" not in fast
     assert "| mean |" in recall_split.table({"toy": fast})
     assert fast["heading_error"] == full["metrics"]["heading_error"]  # the same right matches

@@ -33,6 +33,8 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         align_yaws=(),
         context_weight=0.0,
         verify_views=0,
+        select_context_extra=0,
+        select_context_weight=2.0,
         render_workers=1,
         out=tmp_path,
     )
