@@ -34,6 +34,9 @@ if TYPE_CHECKING:
 
 FORMAT = "c2f-jax-map/1"
 _META_KEYS = ("size", "model", "params", "recognizer", "dtypes")
+# recognizer config fields added since the format's first version, with the value that gives
+# back the recognizer of a map saved before them
+_ADDED_FIELDS = {"select_context_extra": 0}
 
 
 class MapError(ValueError):
@@ -125,7 +128,7 @@ def _config(path: Path, saved: dict[str, Any]) -> RecognizerConfig:
     if unknown:
         raise MapError(f"{path}: recognizer config fields this version does not know: {unknown}")
     try:
-        return RecognizerConfig(**saved)
+        return RecognizerConfig(**{**_ADDED_FIELDS, **saved})
     except (TypeError, ValueError) as err:
         raise MapError(f"{path}: its recognizer config is not valid: {err}") from err
 

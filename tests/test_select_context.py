@@ -95,3 +95,16 @@ def test_select_context_configs():
     ad = dataclasses.replace(BASE, mode="ad", select_context_extra=10, context_weight=0.0)
     assert not ad.reranks_context and not ad.uses_context and ad.depth == 10
     assert RecognizerConfig().select_context_extra == 10 and RecognizerConfig().depth == 35
+
+
+def test_fewer_views_per_candidate_with_the_re_ranked_selection():
+    """``verify_views`` picks each re-ranked candidate's views by its own Scan Context heading:
+    every verified candidate has exactly that many taus, the others none."""
+    rec = filled(dataclasses.replace(
+        BASE, oblique=(45.0, 135.0), select_context_extra=3, verify_views=2))  # fmt: skip
+    for q in (2, 8):
+        got = rec.query(clouds()[q])
+        counts = (~np.isnan(got.view_taus)).sum(axis=1)
+        verified = ~np.isnan(got.taus)
+        assert verified.sum() == BASE.k
+        assert (counts[verified] == 2).all() and (counts[~verified] == 0).all()
