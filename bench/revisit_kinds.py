@@ -150,7 +150,7 @@ def run_sequence(folder: Path):
 def first_k_verified(folder: Path, saved: dict) -> None:
     """Refuse a run whose verified candidates are not its first ``k`` (``select_context_extra``),
     for the tools that re-rank those columns."""
-    if saved.get("select_context_extra"):
+    if saved.get("select_context_extra") and saved.get("mode", "cf") == "cf":
         raise SystemExit(
             f"{folder}: its candidates were re-ranked with Scan Context before verification "
             f"(select_context_extra={saved['select_context_extra']}), so its verified ones are "

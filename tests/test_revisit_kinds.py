@@ -124,5 +124,6 @@ def test_the_ceiling_counts_the_verified_candidates_where_taus_mark_them():
 
 def test_tools_reading_the_first_k_columns_refuse_a_re_ranked_run(tmp_path):
     revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 0})
+    revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 10, "mode": "ad"})
     with pytest.raises(SystemExit, match="select_context_extra=35"):
         revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 35})
