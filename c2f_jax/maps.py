@@ -134,13 +134,10 @@ def _config(path: Path, saved: dict[str, Any]) -> RecognizerConfig:
 
 
 def _template(recognizer: PlaceRecognizer) -> dict[str, Any]:
-    """The database keys ``recognizer`` stores per scan, as arrays of one row (from a dummy scan
-    added to a recognizer of the same weights and config)."""
-    from c2f_jax.pipeline import PlaceRecognizer
-
-    probe = PlaceRecognizer(recognizer.network, recognizer.params, recognizer.config)
-    probe.add(np.zeros((1, 3), np.float32))
-    return probe._store.data
+    """The database keys an empty ``recognizer`` stores per scan, as its buffers after a dummy
+    scan is added (the caller's ``restore`` then replaces them)."""
+    recognizer.add(np.zeros((1, 3), np.float32))
+    return recognizer._store.data
 
 
 def load_map(
