@@ -89,6 +89,13 @@ flags.DEFINE_list(
     "RecognizerConfig's (-4,4).",
 )
 flags.DEFINE_list(
+    "verify_shifts",
+    None,
+    "Metres (comma-separated) by which the query's sensor is also moved along its x axis for "
+    "views the overlap head verifies but the selection does not use; empty: none (the paper). "
+    "Default: RecognizerConfig's (-8,8).",
+)
+flags.DEFINE_list(
     "oblique",
     None,
     "Degrees (comma-separated) by which the query is also turned (its points rotated) for more "
@@ -167,7 +174,8 @@ def main(argv):
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
     given = {name: getattr(_F, name) for name in fields if name in _F}
-    for name, unit in (("shifts", "metres"), ("oblique", "degrees"), ("align_yaws", "degrees")):
+    lists = (("shifts", "metres"), ("verify_shifts", "metres"), ("oblique", "degrees"))
+    for name, unit in (*lists, ("align_yaws", "degrees")):
         if given.get(name) is not None:
             try:
                 given[name] = tuple(float(s) for s in given[name])

@@ -59,7 +59,7 @@ class EvalConfig:
     nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
     ``verify_penalty``: subtracted from the tau of a verified view turned across the road;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
-    and verified; ``oblique``: degrees the query is also turned by for more verified views;
+    and verified; ``verify_shifts``: more such metres, verified only; ``oblique``: degrees the query is also turned by for more verified views;
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
     ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment;
     ``context_weight``: tau minus this times the Scan Context distance ranks; ``verify_views``:
@@ -90,6 +90,7 @@ class EvalConfig:
     turn_penalty: float = RecognizerConfig.turn_penalty
     verify_penalty: float = RecognizerConfig.verify_penalty
     shifts: tuple[float, ...] = RecognizerConfig.shifts
+    verify_shifts: tuple[float, ...] = RecognizerConfig.verify_shifts
     oblique: tuple[float, ...] = RecognizerConfig.oblique
     select_oblique: bool = RecognizerConfig.select_oblique
     tie_margin: float = RecognizerConfig.tie_margin
@@ -448,6 +449,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         turn_penalty=config.turn_penalty,
         verify_penalty=config.verify_penalty,
         shifts=config.shifts,
+        verify_shifts=config.verify_shifts,
         oblique=config.oblique,
         select_oblique=config.select_oblique,
         tie_margin=config.tie_margin,

@@ -264,9 +264,10 @@ class PlaceRecognizer:
         self._turns = max(self._insert_turns, config.verify_turns, config.select_turns)
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
-        # view 0 unmoved, the shifted sensor positions, the oblique turns (, the tie-break's
-        # turns): one voxelize call
-        moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in config.shifts]
+        # view 0 unmoved, the shifted sensor positions (selected, then verified only), the
+        # oblique turns (, the tie-break's turns): one voxelize call
+        moved = (*config.shifts, *config.verify_shifts)
+        moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in moved]
         align_yaws = config.align_yaws if config.aligns else ()
         moves += [(0.0, 0.0, np.radians(a)) for a in (*config.oblique, *align_yaws)]
         self._offsets = np.array(moves, np.float32)
@@ -276,8 +277,8 @@ class PlaceRecognizer:
             penalty = np.concatenate([penalty, np.full(len(config.oblique), config.turn_penalty)])
         # per probe view: as it is, turned, shifted (, oblique)
         self._penalty = jnp.asarray(penalty, jnp.float32)
-        # per verified view: as it is, turned, shifted, oblique
-        turns, shifts = config.verify_turns, len(config.shifts)
+        # per verified view: as it is, turned, shifted (selected, then verified only), oblique
+        turns, shifts = config.verify_turns, len(moved)
         verify_penalty = np.zeros(turns + shifts + len(config.oblique), np.float32)
         reverse = turns // 2  # the view turned by 180 degrees
         verify_penalty[[t for t in range(1, turns) if t != reverse]] = config.verify_penalty
@@ -289,7 +290,7 @@ class PlaceRecognizer:
         if config.verify_views > len(headings):
             raise ValueError(
                 f"verify_views={config.verify_views}: the query has only {len(headings)} "
-                f"verified views (verify_turns, shifts, oblique)"
+                f"verified views (verify_turns, shifts, verify_shifts, oblique)"
             )
 
     def __len__(self) -> int:
@@ -399,18 +400,22 @@ class PlaceRecognizer:
     def _embed_query(self, scan, timings):
         """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV
         feature and database keys, the views the overlap head verifies (``verify_turns`` turned
-        ones, the shifted ones, the oblique ones) and the keys + the selection's probe
-        (:meth:`_with_probe`; the oblique views only with ``select_oblique``)."""
+        ones, the shifted ones, those of ``verify_shifts``, the oblique ones) and the keys + the
+        selection's probe (:meth:`_with_probe`: not the ``verify_shifts`` views; the oblique
+        views only with ``select_oblique``)."""
         bevs = self._voxelize(scan, timings, shifted=True)
         views, keys = self._embed(bevs[0], timings, structure=False)
         keys = self._with_context(scan, keys, timings)
         spectra = None
-        turned_from = 1 + len(self.config.shifts)
+        selected = len(self.config.shifts)
+        turned_from = 1 + selected + len(self.config.verify_shifts)
         if self.config.aligns:
             structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # oblique, align_yaws
             keys["structure"], spectra = _timed(timings, "align", self._structure_views, structure)
         extra = self._encode_shifted(bevs[1 : turned_from + len(self.config.oblique)], timings)
-        moved = extra if self.config.selects_oblique else extra[: len(self.config.shifts)]
+        moved = extra[:selected]
+        if self.config.selects_oblique:
+            moved = jnp.concatenate([moved, extra[turned_from - 1 :]])
         probed = self._with_probe(views, moved, keys, timings)
         if spectra is not None:
             probed["structure_views"] = spectra

@@ -20,8 +20,9 @@ EXCLUDE = 10
 
 def RecognizerConfig(**settings) -> _RecognizerConfig:  # noqa: N802
     """The recognizer's config with the descriptor's first ``k`` verified (no Scan Context in
-    the selection; ``tests/test_select_context.py`` tests that), unless ``settings`` say."""
-    return _RecognizerConfig(**{"select_context_extra": 0, **settings})
+    the selection; ``tests/test_select_context.py`` tests that) and no ``verify_shifts`` views
+    (tested by their own test), unless ``settings`` say."""
+    return _RecognizerConfig(**{"select_context_extra": 0, "verify_shifts": (), **settings})
 
 
 @functools.lru_cache
@@ -45,6 +46,7 @@ def online(mode: str, storage: str = "float32"):
         describe_turns=1,
         select_turns=1,
         shifts=(),
+        verify_shifts=(),
         oblique=(),
         tie_margin=0.0,
         context_weight=0.0,
@@ -193,6 +195,7 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
         describe_turns=describe_turns,
         select_turns=1,
         shifts=(),
+        verify_shifts=(),
         oblique=(),
         tie_margin=0.0,
         context_weight=0.0,
@@ -230,7 +233,9 @@ def test_a_pooling_descriptor_refuses_summed_turns():
         PlaceRecognizer(
             net,
             net.init(jax.random.key(0)),
-            RecognizerConfig(describe_turns=2, select_turns=1, shifts=(), oblique=()),
+            RecognizerConfig(
+                describe_turns=2, select_turns=1, shifts=(), verify_shifts=(), oblique=()
+            ),
         )
     with pytest.raises(ValueError, match="select_turns=1"):
         PlaceRecognizer(net, net.init(jax.random.key(0)), RecognizerConfig())
@@ -258,7 +263,12 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
             net,
             params,
             RecognizerConfig(
-                verify_turns=1, describe_turns=turns, select_turns=1, shifts=(), oblique=()
+                verify_turns=1,
+                describe_turns=turns,
+                select_turns=1,
+                shifts=(),
+                verify_shifts=(),
+                oblique=(),
             ),
         )
         return np.asarray(rec.embed(cloud)[1])
@@ -285,6 +295,7 @@ def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
         select_turns=select_turns,
         turn_penalty=penalty,
         shifts=(),
+        verify_shifts=(),
         oblique=(),
         tie_margin=0.0,
         context_weight=0.0,
@@ -338,7 +349,14 @@ def test_turned_query_views_find_a_scan_seen_turned():
     turned[:, 0], turned[:, 1] = -points[:, 1], points[:, 0]
     penalty = 0.01
     cfg = RecognizerConfig(
-        mode="cf", k=3, num_ranked=4, exclude=0, select_turns=4, turn_penalty=penalty, shifts=()
+        mode="cf",
+        k=3,
+        num_ranked=4,
+        exclude=0,
+        select_turns=4,
+        turn_penalty=penalty,
+        shifts=(),
+        verify_shifts=(),
     )
     rec = PlaceRecognizer(net, params, cfg)
     plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, select_turns=1))
@@ -372,7 +390,7 @@ def test_a_shifted_query_view_finds_the_scan_a_few_metres_behind():
     ahead[:, 0] -= 4.0
     cfg = RecognizerConfig(mode="cf", k=3, num_ranked=4, exclude=0, shifts=(-4.0, 4.0))
     rec = PlaceRecognizer(net, params, cfg)
-    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, shifts=()))
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, shifts=(), verify_shifts=()))
     for cloud in clouds:
         rec.add(cloud)
         plain.add(cloud)
@@ -386,6 +404,36 @@ def test_a_shifted_query_view_finds_the_scan_a_few_metres_behind():
     np.testing.assert_array_equal(rec.shifted_views(ahead).shape, (2, *net.config.feature_shape))
 
 
+def test_a_verify_shift_view_verifies_the_scan_8_m_behind_without_selecting():
+    """The query's sensor is 8 m ahead of where database scan 3 was taken: its view of
+    ``verify_shifts=(-8,)`` is that scan's BEV, so scan 3's tau is its tau with itself, while
+    the candidates and their descriptor distances are those without the view."""
+    net, params = tiny_network()
+    grid = lambda p: (np.round(np.asarray(p, np.float64) * 64) / 64).astype(np.float32)  # noqa: E731
+    clouds = [grid(s.points) for s in toy()[1][:12]]
+    ahead = clouds[3].copy()
+    ahead[:, 0] -= 8.0
+    cfg = RecognizerConfig(
+        mode="cf", k=12, num_ranked=12, exclude=0, shifts=(-4.0,), verify_shifts=(-8.0,),
+        oblique=(90.0,), select_oblique=True,
+    )  # fmt: skip
+    rec = PlaceRecognizer(net, params, cfg)
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, verify_shifts=()))
+    for cloud in clouds:
+        rec.add(cloud)
+        plain.add(cloud)
+    result, before = rec.query(ahead), plain.query(ahead)
+    np.testing.assert_array_equal(result.candidates, before.candidates)
+    np.testing.assert_allclose(result.distances, before.distances, atol=1e-6)
+    assert result.view_taus.shape == (12, cfg.verify_turns + 1 + 1 + 1)
+    np.testing.assert_allclose(result.view_taus[:, [0, 1, 2, 3, 4, 6]], before.view_taus, atol=1e-6)
+    feat = net.encode(params, voxelize_scan(clouds[3], net.config.voxel)[None])
+    self_tau = float(net.verify(params, feat[0], feat)[0][0])
+    row = int(np.flatnonzero(result.candidates == 3)[0])
+    np.testing.assert_allclose(result.view_taus[row, 5], self_tau, atol=1e-5)
+    assert rec.view_headings[5] == 0.0
+
+
 def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
     """The query is database scan 3 seen from its sensor turned -45 degrees (its points turned
     +45): the oblique view, the sensor turned +45 degrees, is that scan's BEV, so its tau is the scan's tau with itself, and
@@ -396,7 +444,14 @@ def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
     cfg = RecognizerConfig(
-        mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), oblique=(45.0,), select_oblique=False
+        mode="cf",
+        k=12,
+        num_ranked=12,
+        exclude=0,
+        shifts=(),
+        verify_shifts=(),
+        oblique=(45.0,),
+        select_oblique=False,
     )
     rec = PlaceRecognizer(net, params, cfg)
     plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, oblique=()))
@@ -419,17 +474,22 @@ def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
 
 def test_shifts_are_metres():
     assert RecognizerConfig(shifts=[-4, 4]).shifts == (-4.0, 4.0)
-    assert RecognizerConfig(shifts=()).shifts == ()
+    assert RecognizerConfig(shifts=(), verify_shifts=()).shifts == ()
     with pytest.raises(ValueError, match="finite"):
         RecognizerConfig(shifts=(float("nan"),))
     assert RecognizerConfig(oblique=45).oblique == (45.0,)
+    assert RecognizerConfig(verify_shifts=[-8, 8]).verify_shifts == (-8.0, 8.0)
+    with pytest.raises(ValueError, match="verify_shifts must be finite"):
+        RecognizerConfig(verify_shifts=(float("inf"),))
     with pytest.raises(ValueError, match="oblique must be finite degrees"):
         RecognizerConfig(oblique=(float("inf"),))
     with pytest.raises(ValueError, match="shifts=()"):
         RecognizerConfig(describe_turns=2, select_turns=1)
     with pytest.raises(ValueError, match="select_oblique=False"):
-        RecognizerConfig(describe_turns=2, select_turns=1, shifts=())
-    RecognizerConfig(describe_turns=2, select_turns=1, shifts=(), select_oblique=False)
+        RecognizerConfig(describe_turns=2, select_turns=1, shifts=(), verify_shifts=())
+    RecognizerConfig(
+        describe_turns=2, select_turns=1, shifts=(), verify_shifts=(), select_oblique=False
+    )
 
 
 def test_select_oblique_finds_a_scan_seen_turned_between_quarter_turns():
@@ -441,7 +501,9 @@ def test_select_oblique_finds_a_scan_seen_turned_between_quarter_turns():
     a = np.radians(45.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
-    cfg = RecognizerConfig(mode="cf", k=3, num_ranked=4, exclude=0, shifts=(), oblique=(45.0,))
+    cfg = RecognizerConfig(
+        mode="cf", k=3, num_ranked=4, exclude=0, shifts=(), verify_shifts=(), oblique=(45.0,)
+    )
     rec = PlaceRecognizer(net, params, cfg)
     plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, select_oblique=False))
     for cloud in clouds:
@@ -508,7 +570,9 @@ def test_align_yaws_add_tie_break_views_only():
     a = np.radians(30.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     turned = (clouds[3][:, :3] @ rot.T).astype(np.float32)
-    cfg = RecognizerConfig(mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), oblique=())
+    cfg = RecognizerConfig(
+        mode="cf", k=12, num_ranked=12, exclude=0, shifts=(), verify_shifts=(), oblique=()
+    )
     peaks, results = {}, {}
     for yaws in ((), (30.0,)):
         rec = PlaceRecognizer(net, params, dataclasses.replace(cfg, align_yaws=yaws))
@@ -533,7 +597,14 @@ def test_context_weight_ranks_by_tau_minus_the_scan_context_distance():
     net, params = tiny_network()
     clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
     base = RecognizerConfig(
-        mode="cf", k=8, num_ranked=8, exclude=0, shifts=(), oblique=(), tie_margin=0.0
+        mode="cf",
+        k=8,
+        num_ranked=8,
+        exclude=0,
+        shifts=(),
+        verify_shifts=(),
+        oblique=(),
+        tie_margin=0.0,
     )
     recognizers = {w: PlaceRecognizer(net, params, dataclasses.replace(base, context_weight=w))
                    for w in (0.0, 0.5, 1e3)}  # fmt: skip

@@ -25,6 +25,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         turn_penalty=0.05,
         verify_penalty=0.0,
         shifts=(),
+        verify_shifts=(),
         oblique=(),
         select_oblique=False,
         tie_margin=0.0,

@@ -27,6 +27,7 @@ def toy_run(tmp_path_factory, request):
         verify_turns=4,
         select_turns=1,
         shifts=(),
+        verify_shifts=(),
         oblique=(45.0, 315.0),
         tie_margin=0.3,
         tie_peak_weight=5.0,
