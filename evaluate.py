@@ -93,7 +93,7 @@ flags.DEFINE_list(
     None,
     "Metres (comma-separated) by which the query's sensor is also moved along its x axis for "
     "views the overlap head verifies but the selection does not use; empty: none (the paper). "
-    "Default: RecognizerConfig's (-8,8).",
+    "Default: RecognizerConfig's (none).",
 )
 flags.DEFINE_list(
     "oblique",

@@ -36,7 +36,7 @@ FORMAT = "c2f-jax-map/1"
 _META_KEYS = ("size", "model", "params", "recognizer", "dtypes")
 # recognizer config fields added since the format's first version, with the value that gives
 # back the recognizer of a map saved before them
-_ADDED_FIELDS = {"select_context_extra": 0, "verify_shifts": ()}
+_ADDED_FIELDS = {"select_context_extra": 0}
 
 
 class MapError(ValueError):

@@ -51,11 +51,12 @@ class RecognizerConfig:
     head place far apart, is compared from nearly its own viewpoint. Each shift costs one
     voxelization, encoder pass and descriptor and ``k`` more pair verifications; it needs
     ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``).
-    ``verify_shifts`` (metres, default ``(-8, 8)`` since the thirty-fourth session; ``()``: the
-    paper): more views from the query's sensor moved along its x axis that the overlap head
-    verifies but the selection does not use, so a database scan 6-10 m behind or ahead on the
-    same road is verified from nearly its own viewpoint without taking a candidate slot. Each
-    costs one voxelization, encoder pass and ``k`` pair verifications.
+    ``verify_shifts`` (metres, default ``()``: none, as the paper; e.g. ``(-8, 8)``): more views
+    from the query's sensor moved along its x axis that the overlap head verifies but the
+    selection does not use, so a database scan 6-10 m behind or ahead on the same road is
+    verified from nearly its own viewpoint without taking a candidate slot (thirty-fourth
+    session: 07 +3 queries, the held-out world -2, so not a default). Each costs one
+    voxelization, encoder pass and ``k`` pair verifications.
     ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is
     also voxelized turned by each of these angles (its points rotated about the sensor, not the
     grid), and the overlap head verifies those views too (not the selection): crossings of
@@ -114,7 +115,7 @@ class RecognizerConfig:
     turn_penalty: float = 0.05
     verify_penalty: float = 0.0
     shifts: tuple[float, ...] = (-4.0, 4.0)
-    verify_shifts: tuple[float, ...] = (-8.0, 8.0)
+    verify_shifts: tuple[float, ...] = ()
     oblique: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
     select_oblique: bool = True
     tie_margin: float = 0.1

@@ -96,8 +96,8 @@ def test_metrics_match_the_rankings_on_disk(toy_run):
     revisit = metrics.revisits(seq.positions_2d, 10)[ranks["queries"]]
     assert heading["count"] == int((right[:, 0] & revisit).sum()) > 0
     assert 0.0 <= heading["median_deg"] <= heading["p95_deg"] <= 180.0
-    views = ranks["view_taus"]  # the recognizer's twelve query views, the K verified filled
-    assert views.shape == (*ranks["taus"].shape, 12) and views.dtype == np.float32
+    views = ranks["view_taus"]  # the recognizer's ten query views, the K verified filled
+    assert views.shape == (*ranks["taus"].shape, 10) and views.dtype == np.float32
     np.testing.assert_allclose(views[:, :4].max(-1), ranks["taus"][:, :4], atol=1e-6)
     assert ranks["context_shifts"].shape == ranks["context_distances"].shape
     sc = m["scan_context"]  # the baseline beside ours, same queries and protocol

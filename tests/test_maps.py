@@ -13,8 +13,7 @@ from c2f_jax import maps
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 MAPPED = 30  # scans in the map; the toy's later lap queries it
-# no structure, no contexts, the views of the thirty-third session
-BARE = dict(tie_margin=0.0, context_weight=0.0, select_context_extra=0, verify_shifts=())
+BARE = dict(tie_margin=0.0, context_weight=0.0, select_context_extra=0)  # no structure, no contexts
 
 
 @functools.lru_cache
@@ -167,18 +166,16 @@ def test_a_map_with_a_config_this_version_cannot_use_is_refused(tmp_path):
 
 
 def test_a_map_saved_before_a_config_field_existed_loads_as_it_was_built(tmp_path):
-    """A record without ``select_context_extra`` and ``verify_shifts`` (maps of the
-    thirty-second session) was built by a recognizer that verified the descriptor's first
-    ``k`` against no ``verify_shifts`` views, and loads as that one."""
+    """A record without ``select_context_extra`` (maps of the thirty-second session) was built
+    by a recognizer that verified the descriptor's first ``k``, and loads as that one."""
     net, params = tiny_network()
     path = built(**BARE).save(tmp_path / "old.npz")
     with np.load(path) as f:
         arrays = {name: f[name] for name in f.files}
     meta = json.loads(str(arrays["meta"]))
-    del meta["recognizer"]["select_context_extra"], meta["recognizer"]["verify_shifts"]
+    del meta["recognizer"]["select_context_extra"]
     arrays["meta"] = np.asarray(json.dumps(meta))
     np.savez(path, **arrays)
     loaded = PlaceRecognizer.load(path, net, params)
-    assert loaded.config.select_context_extra == 0 and loaded.config.verify_shifts == ()
-    assert loaded.config == built(**BARE).config
+    assert loaded.config.select_context_extra == 0 and loaded.config == built(**BARE).config
     assert_same_answers(built(**BARE), loaded)
