@@ -59,7 +59,8 @@ class EvalConfig:
     nearest descriptor distance selects the candidates, ``turn_penalty`` added for a turned one;
     ``verify_penalty``: subtracted from the tau of a verified view turned across the road;
     ``shifts``: metres the query's sensor is moved along its x axis for more views, selected
-    and verified; ``verify_shifts``: more such metres, verified only; ``oblique``: degrees the query is also turned by for more verified views;
+    and verified; ``verify_shifts``: more such metres, verified only; ``oblique``: degrees
+    the query is also turned by for more verified views;
     ``select_oblique``: the oblique views also select; ``tie_margin`` / ``tie_radius`` /
     ``tie_peak_weight`` / ``align_yaws``: near ties of tau broken by structure alignment;
     ``context_weight``: tau minus this times the Scan Context distance ranks; ``verify_views``:

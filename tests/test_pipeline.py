@@ -404,11 +404,30 @@ def test_a_shifted_query_view_finds_the_scan_a_few_metres_behind():
     np.testing.assert_array_equal(rec.shifted_views(ahead).shape, (2, *net.config.feature_shape))
 
 
+def _with_and_without(cfg, clouds, query, **without):
+    """``(recognizer, its result, the result of one with ``cfg`` changed by ``without``)`` for
+    ``query`` against a database of ``clouds``."""
+    net, params = tiny_network()
+    rec = PlaceRecognizer(net, params, cfg)
+    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, **without))
+    for cloud in clouds:
+        rec.add(cloud)
+        plain.add(cloud)
+    return rec, rec.query(query), plain.query(query)
+
+
+def _self_tau(bev) -> float:
+    """The tau of a BEV ``[X, Y, Z]`` with itself."""
+    net, params = tiny_network()
+    feat = net.encode(params, bev[None])
+    return float(net.verify(params, feat[0], feat)[0][0])
+
+
 def test_a_verify_shift_view_verifies_the_scan_8_m_behind_without_selecting():
     """The query's sensor is 8 m ahead of where database scan 3 was taken: its view of
     ``verify_shifts=(-8,)`` is that scan's BEV, so scan 3's tau is its tau with itself, while
     the candidates and their descriptor distances are those without the view."""
-    net, params = tiny_network()
+    net, _ = tiny_network()
     grid = lambda p: (np.round(np.asarray(p, np.float64) * 64) / 64).astype(np.float32)  # noqa: E731
     clouds = [grid(s.points) for s in toy()[1][:12]]
     ahead = clouds[3].copy()
@@ -417,19 +436,13 @@ def test_a_verify_shift_view_verifies_the_scan_8_m_behind_without_selecting():
         mode="cf", k=12, num_ranked=12, exclude=0, shifts=(-4.0,), verify_shifts=(-8.0,),
         oblique=(90.0,), select_oblique=True,
     )  # fmt: skip
-    rec = PlaceRecognizer(net, params, cfg)
-    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, verify_shifts=()))
-    for cloud in clouds:
-        rec.add(cloud)
-        plain.add(cloud)
-    result, before = rec.query(ahead), plain.query(ahead)
+    rec, result, before = _with_and_without(cfg, clouds, ahead, verify_shifts=())
     np.testing.assert_array_equal(result.candidates, before.candidates)
     np.testing.assert_allclose(result.distances, before.distances, atol=1e-6)
     assert result.view_taus.shape == (12, cfg.verify_turns + 1 + 1 + 1)
     np.testing.assert_allclose(result.view_taus[:, [0, 1, 2, 3, 4, 6]], before.view_taus, atol=1e-6)
-    feat = net.encode(params, voxelize_scan(clouds[3], net.config.voxel)[None])
-    self_tau = float(net.verify(params, feat[0], feat)[0][0])
     row = int(np.flatnonzero(result.candidates == 3)[0])
+    self_tau = _self_tau(voxelize_scan(clouds[3], net.config.voxel))
     np.testing.assert_allclose(result.view_taus[row, 5], self_tau, atol=1e-5)
     assert rec.view_headings[5] == 0.0
 
@@ -438,7 +451,7 @@ def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
     """The query is database scan 3 seen from its sensor turned -45 degrees (its points turned
     +45): the oblique view, the sensor turned +45 degrees, is that scan's BEV, so its tau is the scan's tau with itself, and
     the selection (which leaves oblique views out) is unchanged."""
-    net, params = tiny_network()
+    net, _ = tiny_network()
     clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
     a = np.radians(45.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
@@ -453,20 +466,14 @@ def test_an_oblique_view_verifies_a_scan_seen_turned_between_quarter_turns():
         oblique=(45.0,),
         select_oblique=False,
     )
-    rec = PlaceRecognizer(net, params, cfg)
-    plain = PlaceRecognizer(net, params, dataclasses.replace(cfg, oblique=()))
-    for cloud in clouds:
-        rec.add(cloud)
-        plain.add(cloud)
-    result, before = rec.query(turned), plain.query(turned)
+    rec, result, before = _with_and_without(cfg, clouds, turned, oblique=())
     np.testing.assert_array_equal(result.candidates, before.candidates)
     bev = np.asarray(voxelize_scan(clouds[3], net.config.voxel))
     back = np.asarray(rec._voxelize(turned, {}, shifted=True)[1])
     assert np.sum(back != bev) <= 0.01 * bev.sum()  # float rounding at cell borders only
     as_is = np.asarray(voxelize_scan(turned, net.config.voxel))
     assert np.sum(as_is != bev) > 0.3 * bev.sum()
-    feat = net.encode(params, bev[None])
-    self_tau = float(net.verify(params, feat[0], feat)[0][0])
+    self_tau = _self_tau(bev)
     row = int(np.flatnonzero(result.candidates == 3)[0])
     np.testing.assert_allclose(result.taus[row], self_tau, atol=5e-3)
     assert np.all(result.taus >= before.taus - 1e-6)

@@ -49,7 +49,7 @@ def ranked(scans):
     return net, params, desc, RankingData(pairs.feats, lists, views)
 
 
-def views_of(net, params, scans, data, shifts=(), verify_shifts=(), oblique=()):
+def views_of(net, params, scans, data, shifts=(), oblique=()):
     """The revisit queries' views with ``shifts`` / ``oblique``, on ``data``'s features."""
     return query_views(net, params, scans, data.feats, revisit_queries(scans), shifts, oblique)
 

@@ -12,8 +12,8 @@ from c2f_jax.baselines import scan_context
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig, context_order
 
 BASE = RecognizerConfig(
-    mode="cf", k=4, num_ranked=10, exclude=0, shifts=(), verify_shifts=(), oblique=(), tie_margin=0.0,
-    context_weight=0.5, select_context_extra=0,
+    mode="cf", k=4, num_ranked=10, exclude=0, shifts=(), verify_shifts=(), oblique=(),
+    tie_margin=0.0, context_weight=0.5, select_context_extra=0,
 )  # fmt: skip
 
 
