@@ -266,8 +266,8 @@ class PlaceRecognizer:
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
         # view 0 unmoved, the shifted sensor positions (selected, then verified only), the
         # oblique turns (, the tie-break's turns): one voxelize call
-        moved = (*config.shifts, *config.verify_shifts)
-        moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in moved]
+        shifted = (*config.shifts, *config.verify_shifts)
+        moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in shifted]
         align_yaws = config.align_yaws if config.aligns else ()
         moves += [(0.0, 0.0, np.radians(a)) for a in (*config.oblique, *align_yaws)]
         self._offsets = np.array(moves, np.float32)
@@ -277,8 +277,13 @@ class PlaceRecognizer:
             penalty = np.concatenate([penalty, np.full(len(config.oblique), config.turn_penalty)])
         # per probe view: as it is, turned, shifted (, oblique)
         self._penalty = jnp.asarray(penalty, jnp.float32)
+        # rows of the encoded moved views (shifted, verified only, oblique) that probe
+        selected, oblique_from = len(config.shifts), len(shifted)
+        oblique = range(oblique_from, oblique_from + len(config.oblique))
+        probing = [*range(selected), *(oblique if config.selects_oblique else ())]
+        self._probe_rows = np.array(probing, np.int32)
         # per verified view: as it is, turned, shifted (selected, then verified only), oblique
-        turns, shifts = config.verify_turns, len(moved)
+        turns, shifts = config.verify_turns, len(shifted)
         verify_penalty = np.zeros(turns + shifts + len(config.oblique), np.float32)
         reverse = turns // 2  # the view turned by 180 degrees
         verify_penalty[[t for t in range(1, turns) if t != reverse]] = config.verify_penalty
@@ -407,16 +412,12 @@ class PlaceRecognizer:
         views, keys = self._embed(bevs[0], timings, structure=False)
         keys = self._with_context(scan, keys, timings)
         spectra = None
-        selected = len(self.config.shifts)
-        turned_from = 1 + selected + len(self.config.verify_shifts)
+        turned_from = 1 + len(self.config.shifts) + len(self.config.verify_shifts)
         if self.config.aligns:
             structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # oblique, align_yaws
             keys["structure"], spectra = _timed(timings, "align", self._structure_views, structure)
         extra = self._encode_shifted(bevs[1 : turned_from + len(self.config.oblique)], timings)
-        moved = extra[:selected]
-        if self.config.selects_oblique:
-            moved = jnp.concatenate([moved, extra[turned_from - 1 :]])
-        probed = self._with_probe(views, moved, keys, timings)
+        probed = self._with_probe(views, extra[self._probe_rows], keys, timings)
         if spectra is not None:
             probed["structure_views"] = spectra
         turned = views[:: self._turns // self.config.verify_turns]
