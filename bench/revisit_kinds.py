@@ -147,6 +147,17 @@ def run_sequence(folder: Path):
     return load_sequence(config), saved
 
 
+def verified_columns(taus: np.ndarray, k: int) -> np.ndarray:
+    """``[Q, k]`` the columns of ``taus`` ``[Q, R]`` holding a tau (the verified candidates,
+    the first ``k`` or those ``select_context_extra`` chose), in order; ``-1`` pads a row with
+    fewer."""
+    out = np.full((len(taus), k), -1)
+    for row, verified in enumerate(~np.isnan(taus)):
+        columns = np.flatnonzero(verified)[:k]
+        out[row, : len(columns)] = columns
+    return out
+
+
 def first_k_verified(folder: Path, saved: dict) -> None:
     """Refuse a run whose verified candidates are not its first ``k`` (``select_context_extra``),
     for the tools that re-rank those columns."""

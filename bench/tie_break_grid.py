@@ -14,8 +14,15 @@ does.
     python bench/tie_break_grid.py .cache/recall_split/runs/* --margins 0.05 0.1 0.15
     python bench/tie_break_grid.py .cache/recall_split/runs/06 --yaws $(seq 15 15 345)
 
+``--drop-views`` first ranks each candidate by its best tau over the verified views but those
+(indices in the order of the run's ``view_taus``): the run as if the recognizer had not
+verified them, exact for views that do not select (``verify_shifts``):
+
+    python bench/tie_break_grid.py .cache/recall_split/runs/07 --weights 5 --drop-views 6
+
 Prints, per margin and weight, the queries ranked right (summed over the runs) and the mean
-Recall@1 (%).
+Recall@1 (%). A run whose selection was re-ranked with Scan Context (``select_context_extra``)
+is read at the candidates it verified.
 """
 
 from __future__ import annotations
@@ -115,20 +122,29 @@ def context_distances(sequence, queries, cands) -> np.ndarray:
 def run_arrays(
     folder: Path, sequence, saved: dict, voxel: VoxelConfig, yaws=None, context: bool = False
 ) -> dict:
-    """:func:`load_run` of a run over ``sequence`` (given, e.g. one not in the registry)."""
-    from revisit_kinds import first_k_verified
+    """:func:`load_run` of a run over ``sequence`` (given, e.g. one not in the registry). Its
+    ``k`` verified candidates are the columns holding a tau (the first ``k``, or those a
+    selection re-ranked with ``select_context_extra`` chose); ``views`` ``[Q, K, T]`` are their
+    per-view taus where the run stored them (else ``None``)."""
+    from revisit_kinds import verified_columns
 
-    first_k_verified(folder, saved)
-    k = saved["k"]
     with np.load(folder / "rankings.npz") as f:
         queries, cands, taus, ranking = (f[n] for n in ("queries", "candidates", "taus", "ranking"))
-        stored_context = f.get("context_distances")
+        stored_context, views = f.get("context_distances"), f.get("view_taus")
     positions = np.asarray(sequence.positions_2d)
     keep = metrics.revisits(positions, saved["exclude"], saved["radius"])[queries]
-    queries, cands, taus = queries[keep], cands[keep][:, :k], taus[keep][:, :k]
-    taus = np.where(cands >= 0, taus, np.nan)
+    columns = verified_columns(taus[keep], saved["k"])
+    valid = columns >= 0
+
+    def verified(array: np.ndarray, fill) -> np.ndarray:
+        at = np.maximum(columns, 0).reshape(*columns.shape, *(1,) * (array.ndim - 2))
+        mask = valid.reshape(at.shape)
+        return np.where(mask, np.take_along_axis(array[keep], at, axis=1), fill)
+
+    queries, cands, taus = queries[keep], verified(cands, -1), verified(taus, np.nan)
+    views = None if views is None else verified(views, np.nan)
     if stored_context is not None:
-        distances = stored_context[keep][:, :k]
+        distances = verified(stored_context, np.nan)
     elif context:
         distances = context_distances(sequence, queries, cands)
     else:
@@ -140,9 +156,29 @@ def run_arrays(
     right = metrics.match_correct(positions, queries, cands, saved["radius"])
     return dict(
         right=right, queries=queries, cands=cands, taus=taus, context=distances,
-        offsets=offsets, peaks=peaks, stored=stored, saved=saved,
+        offsets=offsets, peaks=peaks, stored=stored, saved=saved, views=views,
         own_views=tuple(yaws) == tuple(own),
     )  # fmt: skip
+
+
+def without_views(run: dict, drop) -> dict:
+    """``run`` with each candidate's tau the best over its verified views but those at the
+    indices ``drop`` (the order of ``view_taus``: the quarter turns, ``shifts``,
+    ``verify_shifts``, ``oblique``): the ranking as if the recognizer had not verified them.
+    Exact for views that do not select (``verify_shifts``, the oblique views without
+    ``select_oblique``)."""
+    views = run["views"]
+    if views is None:
+        raise SystemExit("the run stored no per-view taus (view_taus); rerun it to drop views")
+    if run["saved"].get("verify_penalty"):
+        raise SystemExit("the run penalised some views (verify_penalty); views cannot be dropped")
+    drop = sorted({int(i) for i in drop})
+    if drop and not 0 <= drop[0] <= drop[-1] < views.shape[-1]:
+        raise SystemExit(f"views {drop}: the run verified {views.shape[-1]} views, 0-based")
+    kept = np.delete(views, drop, axis=-1)
+    unverified = np.isnan(kept).all(axis=-1)
+    best = np.where(unverified, np.nan, np.nanmax(np.where(unverified[..., None], 0.0, kept), -1))
+    return {**run, "taus": best, "own_views": False}
 
 
 def scores(run: dict, context_weight: float | None = None) -> np.ndarray:
@@ -197,12 +233,22 @@ def main() -> None:
         help="also grid context_weight (tau minus this x the Scan Context distance; computed "
         "from the scans unless the run stored them); default: each run's own",
     )
+    parser.add_argument(
+        "--drop-views",
+        nargs="*",
+        type=int,
+        default=[],
+        help="rank each candidate by its best tau without these verified views (0-based, the "
+        "order of view_taus: the quarter turns, shifts, verify_shifts, oblique)",
+    )
     args = parser.parse_args()
     fused = args.context_weights is not None
     runs = []
     for folder in args.runs:
-        runs.append(load_run(folder, args.yaws, context=fused))
-        r = runs[-1]
+        r = load_run(folder, args.yaws, context=fused)
+        if args.drop_views:
+            r = without_views(r, args.drop_views)
+        runs.append(r)
         check = (
             f"; its own setting gives back its choice for {reproduced(r)}"
             if r["own_views"]

@@ -127,3 +127,9 @@ def test_tools_reading_the_first_k_columns_refuse_a_re_ranked_run(tmp_path):
     revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 10, "mode": "ad"})
     with pytest.raises(SystemExit, match="select_context_extra=35"):
         revisit_kinds.first_k_verified(tmp_path, {"k": 25, "select_context_extra": 35})
+
+
+def test_verified_columns_are_where_the_taus_are_padded_with_minus_one():
+    taus = np.array([[0.9, np.nan, 0.1, 0.3], [np.nan, np.nan, 0.2, np.nan]])
+    got = revisit_kinds.verified_columns(taus, k=2)
+    assert got.tolist() == [[0, 2], [2, -1]]

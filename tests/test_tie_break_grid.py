@@ -76,3 +76,52 @@ def test_margin_zero_ranks_by_tau_alone(toy_run):
     run, _, _ = toy_run
     first = tie_break_grid.choices(run["taus"], run["offsets"], run["peaks"], 0.0, 10.0, 5.0)
     np.testing.assert_array_equal(first, np.nanargmax(run["taus"], axis=1))
+
+
+def _toy_view_run(out, seq, verify_shifts):
+    """A toy CF run whose selection Scan Context re-ranks (its verified candidates are not
+    the first ``k``), with ``verify_shifts`` views that verify only."""
+    config = toy_eval_config(
+        out,
+        verify_turns=4,
+        select_turns=1,
+        shifts=(),
+        verify_shifts=verify_shifts,
+        oblique=(45.0,),
+        tie_margin=0.3,
+        context_weight=0.5,
+        select_context_extra=3,
+        plots=False,
+        scan_context=False,
+    )
+    name = f"views{len(verify_shifts)}"
+    with pytest.warns(UserWarning, match="untrained"):
+        recall_split.sequence_recall(config, sequence=seq, progress=False, run_dir=out / name)
+    saved = json.loads((out / name / "config.json").read_text())["eval"]
+    return tie_break_grid.run_arrays(out / name, seq, saved, get_config("tiny").voxel)
+
+
+def test_dropping_a_verify_only_view_gives_the_run_without_it(tmp_path):
+    """Offline, a run less its ``verify_shifts`` view (index 4: after the four quarter turns)
+    ranks every query as the recognizer without that view did; the re-ranked selection's
+    verified candidates are read where their taus are."""
+    seq = ToySequence()
+    with_view = _toy_view_run(tmp_path, seq, (3.0,))
+    without = _toy_view_run(tmp_path, seq, ())
+    np.testing.assert_array_equal(with_view["cands"], without["cands"])
+    assert with_view["views"].shape[-1] == without["views"].shape[-1] + 1 == 6
+    assert tie_break_grid.reproduced(with_view) == len(with_view["taus"])
+    dropped = tie_break_grid.without_views(with_view, [4])
+    np.testing.assert_allclose(dropped["taus"], without["taus"], atol=1e-6)
+    s = without["saved"]
+    first = tie_break_grid.choices(
+        tie_break_grid.scores(dropped), dropped["offsets"], dropped["peaks"], s["tie_margin"],
+        s["tie_radius"], s["tie_peak_weight"],
+    )  # fmt: skip
+    np.testing.assert_array_equal(first, without["stored"])
+    assert np.any(with_view["views"][..., 4] > without["taus"])  # the view did verify
+    with np.load(tmp_path / "views1" / "rankings.npz") as f:
+        k = with_view["saved"]["k"]
+        assert np.isnan(f["taus"][:, :k]).any()  # some verified candidate lay beyond the k-th
+    with pytest.raises(SystemExit, match="verified 6 views"):
+        tie_break_grid.without_views(with_view, [6])
