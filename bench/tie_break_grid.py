@@ -16,7 +16,8 @@ does.
 
 ``--drop-views`` first ranks each candidate by its best tau over the verified views but those
 (indices in the order of the run's ``view_taus``): the run as if the recognizer had not
-verified them, exact for views that do not select (``verify_shifts``):
+verified them, exact for views that do not select (``verify_shifts``; it prints the names of
+the views it drops). In a run made with ``--verify-shifts=8`` view 6 is that view:
 
     python bench/tie_break_grid.py .cache/recall_split/runs/07 --weights 5 --drop-views 6
 
@@ -161,6 +162,20 @@ def run_arrays(
     )  # fmt: skip
 
 
+def view_names(saved: dict) -> list[str]:
+    """The name of each verified view of a run, in the order of ``view_taus``; those that also
+    selected the candidates end in ``(selects)``."""
+    turns = saved.get("verify_turns", 1)
+    select_turns = saved.get("select_turns", 1)
+    step = turns // max(1, min(turns, select_turns))
+    names = [f"turned {360 * t // turns} deg" + (" (selects)" if t % step == 0 else "")
+             for t in range(turns)]  # fmt: skip
+    names += [f"shifted {s:+g} m (selects)" for s in saved.get("shifts") or ()]
+    names += [f"shifted {s:+g} m, verified only" for s in saved.get("verify_shifts") or ()]
+    selects = " (selects)" if saved.get("select_oblique") else ""
+    return names + [f"oblique {a:g} deg{selects}" for a in saved.get("oblique") or ()]
+
+
 def without_views(run: dict, drop) -> dict:
     """``run`` with each candidate's tau the best over its verified views but those at the
     indices ``drop`` (the order of ``view_taus``: the quarter turns, ``shifts``,
@@ -248,6 +263,14 @@ def main() -> None:
         r = load_run(folder, args.yaws, context=fused)
         if args.drop_views:
             r = without_views(r, args.drop_views)
+            names = view_names(r["saved"])
+            dropped = [names[i] if i < len(names) else f"view {i}" for i in args.drop_views]
+            exact = (
+                ""
+                if all("selects" not in n for n in dropped)
+                else ("; not exact: a view that selected changes the candidates too")
+            )
+            print(f"{folder}: dropped {', '.join(dropped)}{exact}")
         runs.append(r)
         check = (
             f"; its own setting gives back its choice for {reproduced(r)}"

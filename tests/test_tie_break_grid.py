@@ -111,6 +111,9 @@ def test_dropping_a_verify_only_view_gives_the_run_without_it(tmp_path):
     np.testing.assert_array_equal(with_view["cands"], without["cands"])
     assert with_view["views"].shape[-1] == without["views"].shape[-1] + 1 == 6
     assert tie_break_grid.reproduced(with_view) == len(with_view["taus"])
+    names = tie_break_grid.view_names(with_view["saved"])
+    assert len(names) == 6 and names[4] == "shifted +3 m, verified only"
+    assert names[0].endswith("(selects)") and not names[1].endswith("(selects)")  # select_turns 1
     dropped = tie_break_grid.without_views(with_view, [4])
     np.testing.assert_allclose(dropped["taus"], without["taus"], atol=1e-6)
     s = without["saved"]
