@@ -174,8 +174,12 @@ def main(argv):
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
     given = {name: getattr(_F, name) for name in fields if name in _F}
-    lists = (("shifts", "metres"), ("verify_shifts", "metres"), ("oblique", "degrees"))
-    for name, unit in (*lists, ("align_yaws", "degrees")):
+    for name, unit in (
+        ("shifts", "metres"),
+        ("verify_shifts", "metres"),
+        ("oblique", "degrees"),
+        ("align_yaws", "degrees"),
+    ):
         if given.get(name) is not None:
             try:
                 given[name] = tuple(float(s) for s in given[name])

@@ -75,7 +75,7 @@ TURN_OPTIONS = {
     "shifts": "metres the query's sensor is moved along its x axis for more views, selected "
     "and verified (none: the paper; write --shifts=-4,4)",
     "verify_shifts": "more such metres, for views the overlap head verifies but the selection "
-    "does not use (none, the default and the paper; write --verify-shifts=-8,8)",
+    "does not use (none, the default and the paper; write --verify-shifts=8)",
     "oblique": "degrees the query is also turned by (its points rotated) for more verified views "
     "(none: the paper; write --oblique=45,135,225,315)",
     "select_oblique": "the oblique views' descriptors also select the K candidates (true/false)",

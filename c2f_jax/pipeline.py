@@ -271,6 +271,7 @@ class PlaceRecognizer:
         align_yaws = config.align_yaws if config.aligns else ()
         moves += [(0.0, 0.0, np.radians(a)) for a in (*config.oblique, *align_yaws)]
         self._offsets = np.array(moves, np.float32)
+        self._turned_from = 1 + len(shifted)  # the first turned view among the voxelized ones
         penalty = np.zeros(config.select_turns + len(config.shifts), np.float32)
         penalty[1 : config.select_turns] = config.turn_penalty
         if config.selects_oblique:
@@ -412,7 +413,7 @@ class PlaceRecognizer:
         views, keys = self._embed(bevs[0], timings, structure=False)
         keys = self._with_context(scan, keys, timings)
         spectra = None
-        turned_from = 1 + len(self.config.shifts) + len(self.config.verify_shifts)
+        turned_from = self._turned_from
         if self.config.aligns:
             structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # oblique, align_yaws
             keys["structure"], spectra = _timed(timings, "align", self._structure_views, structure)

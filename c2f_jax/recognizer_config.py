@@ -51,12 +51,13 @@ class RecognizerConfig:
     head place far apart, is compared from nearly its own viewpoint. Each shift costs one
     voxelization, encoder pass and descriptor and ``k`` more pair verifications; it needs
     ``describe_turns = 1`` and a descriptor config that pools no turns (else pass ``()``).
-    ``verify_shifts`` (metres, default ``()``: none, as the paper; e.g. ``(-8, 8)``): more views
+    ``verify_shifts`` (metres, default ``()``: none, as the paper; e.g. ``(8,)``): more views
     from the query's sensor moved along its x axis that the overlap head verifies but the
     selection does not use, so a database scan 6-10 m behind or ahead on the same road is
-    verified from nearly its own viewpoint without taking a candidate slot (thirty-fourth
-    session: 07 +3 queries, the held-out world -2, so not a default). Each costs one
-    voxelization, encoder pass and ``k`` pair verifications.
+    verified from nearly its own viewpoint without taking a candidate slot (``(8,)``: 07 +3
+    queries, both held-out worlds unchanged; ``(-8, 8)``: the held-out world -2, the view
+    behind lifting the drive's own scans just outside the window; so not a default). Each
+    costs one voxelization, encoder pass and ``k`` pair verifications.
     ``oblique`` (degrees, default ``(45, 135, 225, 315)``; ``()``: the paper): the query is
     also voxelized turned by each of these angles (its points rotated about the sensor, not the
     grid), and the overlap head verifies those views too (not the selection): crossings of
