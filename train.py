@@ -30,7 +30,8 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.WARNING)  # orbax is chatty at INFO
-    from c2f_jax.training.loop import export_run, load_recorded_config, train_and_evaluate
+    from c2f_jax.training.loop import export_run, train_and_evaluate
+    from c2f_jax.training.run_config import load_recorded_config
 
     if FLAGS.export_only:
         print(f"exported to {export_run(FLAGS.workdir, which=FLAGS.export_which)}")

@@ -18,16 +18,16 @@ from pathlib import Path
 
 from c2f_jax.model import Network
 from c2f_jax.training import checkpointing as ckpt_lib
-from c2f_jax.training import head, loop
+from c2f_jax.training import head, run_config
 from c2f_jax.training.ranking import choice_recall
 
 
 def choice_recalls(workdir: str | Path, weights: list[str]) -> dict[str, dict]:
     """Per weights (``load_pretrained`` names or folders): ``{"lists", "subset", "all"}``,
     the validation lists' count and the choice recall on the run's subset and on all."""
-    config = loop.load_recorded_config(workdir)
+    config = run_config.load_recorded_config(workdir)
     loaded = {name: ckpt_lib.load_pretrained(name) for name in weights}
-    _, val = loop._load_sets(config, loaded[weights[0]][0])
+    _, val = run_config.load_sets(config, loaded[weights[0]][0])
     out = {}
     for name, (model, params) in loaded.items():
         net = Network(model)

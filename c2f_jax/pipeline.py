@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import jax
@@ -23,8 +22,10 @@ import numpy as np
 
 from c2f_jax import alignment, metrics
 from c2f_jax.baselines import scan_context
-from c2f_jax.compact import compress
+from c2f_jax.device_store import GrowingStore
+from c2f_jax.query_result import LoopClosure, QueryResult
 from c2f_jax.recognizer_config import ALIGN_YAWS, MODES, RecognizerConfig
+from c2f_jax.search_kernels import search_kernels
 from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
 __all__ = [
@@ -33,68 +34,6 @@ __all__ = [
 ]  # fmt: skip
 
 STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "context", "prepare")
-
-
-@dataclass(frozen=True)
-class LoopClosure:
-    """``tau``: the match's score; ``heading``: the query's estimated heading relative to the
-    match (degrees, counter-clockwise, ``nan`` if unknown), an initial guess for registration."""
-
-    query: int
-    match: int
-    tau: float
-    heading: float = float("nan")
-
-
-@dataclass
-class QueryResult:
-    """One query against the database ``[0, num_database)``.
-
-    ``candidates`` ``[R]``: descriptor ranking (``-1`` padding), ``distances`` ``[R]`` their
-    descriptor distances, ``taus`` ``[R]`` their overlap scores (``nan`` where not verified).
-    ``ranking`` / ``ranking_scores`` ``[R]``: this mode's final order (score: tau, minus the
-    weighted Scan Context distance with ``context_weight``, or ``1 - d / 2`` in ``ad``).
-    ``match`` / ``score`` are its first entry. ``context_distances`` ``[R]``: the Scan Context
-    distance of each candidate (``nan`` where not verified; ``None`` without ``context_weight``)
-    and ``context_shifts`` ``[R]`` its best column shift (sectors). ``view_taus`` ``[R, T]``
-    (``cf``, ``exhaustive``): the tau of each verified query view (``taus`` is their maximum
-    after ``verify_penalty``; :attr:`PlaceRecognizer.view_headings` the heading each view
-    matches). ``headings`` ``[R]`` (``cf``, ``exhaustive``; along ``ranking``, ``nan`` where not
-    verified): the query's estimated heading relative to each ranked scan (degrees,
-    counter-clockwise, in (-180, 180]): the heading of its best verified view (45-degree
-    steps), refined, when scans keep their Scan Context, to the best column shift within 25
-    degrees of it (6-degree sectors; :func:`~c2f_jax.baselines.scan_context.heading_near`).
-    """
-
-    index: int
-    num_database: int
-    candidates: np.ndarray
-    distances: np.ndarray
-    taus: np.ndarray
-    ranking: np.ndarray
-    ranking_scores: np.ndarray
-    accepted: bool
-    timings: dict[str, float] = field(default_factory=dict)
-    num_verified: int = 0
-    context_distances: np.ndarray | None = None
-    context_shifts: np.ndarray | None = None
-    view_taus: np.ndarray | None = None
-    headings: np.ndarray | None = None
-
-    @property
-    def match(self) -> int:
-        return int(self.ranking[0]) if len(self.ranking) else -1
-
-    @property
-    def score(self) -> float:
-        return float(self.ranking_scores[0]) if len(self.ranking_scores) else float("nan")
-
-    @property
-    def closure(self) -> LoopClosure | None:
-        if not self.accepted:
-            return None
-        heading = float("nan") if self.headings is None else float(self.headings[0])
-        return LoopClosure(self.index, self.match, self.score, heading)
 
 
 def context_order(distances, context_distances, weight: float) -> np.ndarray:
@@ -109,109 +48,11 @@ def descriptor_similarity(distance):
     return 1.0 - distance / 2.0
 
 
-@functools.partial(jax.jit, donate_argnums=0)
-def _set_rows(buffers, index: jax.Array, rows):
-    return jax.tree.map(
-        lambda b, r: jax.lax.dynamic_update_index_in_dim(b, r.astype(b.dtype), index, 0),
-        buffers,
-        rows,
-    )
-
-
-class GrowingStore:
-    """A pytree of device arrays ``[capacity, ...]`` filled row by row.
-
-    Capacity doubles when full (one copy, then in-place donated writes), so jitted consumers
-    see only a few distinct shapes over a long run.
-    """
-
-    def __init__(self, capacity: int = 256):
-        self.size = 0
-        self.data = None
-        self._initial = capacity
-
-    @property
-    def capacity(self) -> int:
-        return 0 if self.data is None else jax.tree.leaves(self.data)[0].shape[0]
-
-    def append(self, rows) -> int:
-        if self.data is None:
-            self.data = jax.tree.map(lambda r: jnp.zeros((self._initial, *r.shape), r.dtype), rows)
-        elif self.size == self.capacity:
-            self.data = jax.tree.map(lambda b: jnp.concatenate([b, jnp.zeros_like(b)]), self.data)
-        self.data = _set_rows(self.data, jnp.int32(self.size), rows)
-        self.size += 1
-        return self.size - 1
-
-    def restore(self, rows, size: int) -> None:
-        """Replace the contents with ``rows`` (a pytree of ``[size, ...]`` arrays), padded to a
-        capacity that doubles from the initial one, as appending them one by one would."""
-        capacity = self._initial
-        while capacity < size:
-            capacity *= 2
-
-        def pad(leaf):
-            return jnp.concatenate(
-                [leaf, jnp.zeros((capacity - size, *leaf.shape[1:]), leaf.dtype)]
-            )
-
-        self.data, self.size = jax.tree.map(pad, rows), size
-
-
 def _timed(timings: dict[str, float], stage: str, fn, *args):
     start = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
     return out
-
-
-@functools.lru_cache(maxsize=8)
-def _kernels(network):
-    """Jitted search kernels of ``network`` (compiled once per capacity bucket and ``k``)."""
-    from c2f_jax.retrieval import select_candidates
-
-    @functools.partial(jax.jit, static_argnames="k")
-    def select(query_desc, db_desc, num_database, k, turn_penalty=0.0):
-        valid = jnp.arange(db_desc.shape[0]) < num_database
-        return select_candidates(query_desc, db_desc, k, valid, turn_penalty)
-
-    @jax.jit
-    def verify_at(params, query_views, entries, idx):
-        """``[K, T]`` tau of each of the query's views ``[T, h, w, C]`` against the database
-        rows ``idx`` ``[K]`` (``nan`` where ``idx < 0``)."""
-        rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
-        taus = network.apply_verify_views(params, query_views, rows).T
-        return jnp.where(idx[:, None] >= 0, taus, jnp.nan)
-
-    @jax.jit
-    def verify_pairs_at(params, query_views, entries, idx, views):
-        """``[K, n]`` tau of database row ``idx[k]`` against query view ``views[k, j]``."""
-        rows = jax.tree.map(lambda b: jnp.take(b, jnp.maximum(idx, 0), axis=0), entries)
-        taus = network.apply_verify_pairs(params, query_views, rows, views)
-        return jnp.where(idx[:, None] >= 0, taus, jnp.nan)
-
-    @functools.partial(jax.jit, static_argnames="storage")
-    def prepare(params, feat, storage):
-        return compress(network.apply_prepare_candidate(params, feat), storage)
-
-    @jax.jit
-    def structure(bevs):
-        """``[B, X, Y, Z]`` -> packed structure images ``[B, S, S / 8]``."""
-        return alignment.pack(alignment.structure_image(bevs, network.config.voxel))
-
-    @jax.jit
-    def structure_views(bevs):
-        """``(packed structure of bevs[0], spectra of it under every quarter turn and of
-        bevs[1:])``: the query's database key and its views for the tie-break, one pass."""
-        images = alignment.structure_image(bevs, network.config.voxel)
-        return alignment.pack(images[0]), alignment.view_spectra(alignment.query_views(images))
-
-    @jax.jit
-    def align_at(spectra, structures, idx):
-        """:func:`~c2f_jax.alignment.phase_offsets` against the database rows ``idx``."""
-        return alignment.phase_offsets(spectra, jnp.take(structures, idx, axis=0))
-
-    return select, verify_at, prepare, structure, structure_views, align_at, verify_pairs_at
 
 
 class PlaceRecognizer:
@@ -234,7 +75,7 @@ class PlaceRecognizer:
         self.params = params
         self.config = config
         self.model_config = network.config
-        kernels = _kernels(network)
+        kernels = search_kernels(network)
         self._select, self._verify_at, self._prepare = kernels[:3]
         self._structure, self._structure_views, self._align_at, self._verify_pairs_at = kernels[3:]
         self._store = GrowingStore(max(config.initial_capacity, config.depth))

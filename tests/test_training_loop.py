@@ -178,7 +178,7 @@ def test_kill_during_save_resumes_from_last_complete_step(tmp_path):
 
 
 def test_prefetch_threads_hand_out_batches_in_step_order():
-    from c2f_jax.training.loop import _Prefetch
+    from c2f_jax.training.fitting import Prefetch
 
     def make(step):
         time.sleep(0.02 * ((-step) % 3))  # later steps finish first within each window
@@ -186,7 +186,7 @@ def test_prefetch_threads_hand_out_batches_in_step_order():
             raise ValueError("bad step 15")
         return step * step
 
-    feed = _Prefetch(make, 3, 20, threads=4)
+    feed = Prefetch(make, 3, 20, threads=4)
     assert [feed.get() for _ in range(12)] == [(s, s * s) for s in range(3, 15)]
     with pytest.raises(ValueError, match="bad step 15"):
         feed.get()

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from c2f_jax.config import get_config
-from c2f_jax.training import checkpointing, loop
+from c2f_jax.model import Network
+from c2f_jax.training import checkpointing, fitting, loop, run_config
 from c2f_jax.training.metrics_log import MetricsLog
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,15 +48,15 @@ def test_smoke_both_stages_and_noop_resume(tmp_path):
     _, again = checkpointing.load_pretrained(str(tmp_path / "again"))
     jax.tree.map(np.testing.assert_array_equal, exported, again)
     # a second run with --workdir alone resumes at the end and trains nothing more
-    again = loop.train_and_evaluate(loop.load_recorded_config(workdir), workdir)
+    again = loop.train_and_evaluate(run_config.load_recorded_config(workdir), workdir)
     assert again["stage2"]["best_step"] == 2
     assert len(MetricsLog(workdir / "metrics.jsonl").rows()) == len(rows)
     _export_latest_is_the_last_step_not_the_best(workdir, tmp_path, exported)
 
 
 def _export_latest_is_the_last_step_not_the_best(workdir, tmp_path, best_params):
-    config = loop.load_recorded_config(workdir)
-    template = loop.state_template(config, loop.model_config(config), 2)
+    config = run_config.load_recorded_config(workdir)
+    template = fitting.state_template(config, run_config.model_config(config), 2)
     with checkpointing.Checkpointer(workdir / "stage2") as ckpt:
         state = ckpt.restore(template)
         state["params"] = jax.tree.map(lambda x: x + 1.0, state["params"])
@@ -101,12 +102,12 @@ def test_stage2_can_train_the_encoder_and_stage3_refits_the_head(tmp_path, in_ba
     rows = MetricsLog(tmp_path / "run" / "metrics.jsonl").rows()
     assert any("val_auc" in r and "val_auc_hard" in r for r in rows if r["stage"] == 3)
     _, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
-    init = loop.Network(TINY).init(jax.random.PRNGKey(c.seed))
+    init = Network(TINY).init(jax.random.PRNGKey(c.seed))
     assert _changed(exported["encoder"], init["encoder"])
     assert _changed(exported["descriptor"], init["descriptor"])
     assert _changed(exported["overlap"], init["overlap"])
     with checkpointing.Checkpointer(tmp_path / "run" / "stage2") as ckpt:
-        stage2 = loop._best_params(ckpt, loop.state_template(c, TINY, 2))
+        stage2 = fitting.best_params(ckpt, fitting.state_template(c, TINY, 2))
     jax.tree.map(
         np.testing.assert_array_equal,
         exported["encoder"],
@@ -172,10 +173,10 @@ def test_stage3_with_the_ranking_term_selects_by_choice_recall(
 
 def test_config_mismatch_is_a_clear_error(tmp_path):
     c = tiny_config.get_config()
-    loop.record_config(c, tmp_path)
+    run_config.record_config(c, tmp_path)
     c.model = "small"
     with pytest.raises(checkpointing.CheckpointMismatchError, match="different model"):
-        loop.record_config(c, tmp_path)
+        run_config.record_config(c, tmp_path)
 
 
 def test_nan_loss_fails_loudly(tmp_path):
@@ -189,7 +190,7 @@ def test_nan_loss_fails_loudly(tmp_path):
         checkpointing.Checkpointer(tmp_path / "ck") as ck,
         pytest.raises(FloatingPointError, match="step 0"),
     ):
-        loop._fit(
+        fitting.fit(
             1,
             cfg,
             state,
@@ -209,22 +210,22 @@ def test_init_from_weights_with_another_head_config(tmp_path):
     other = TINY.replace(
         descriptor=dataclasses.replace(TINY.descriptor, range_frequencies=2),
     )
-    saved = loop.Network(other).init(jax.random.PRNGKey(5))
+    saved = Network(other).init(jax.random.PRNGKey(5))
     checkpointing.export_pretrained(tmp_path / "other", other, saved, {})
     c = tiny_config.get_config()
     c.init_from, c.stages = str(tmp_path / "other"), "2"
-    params = loop._initial_params(c, TINY, loop.Network(TINY))
-    fresh = loop.Network(TINY).init(jax.random.PRNGKey(c.seed))
+    params = loop.initial_params(c, TINY, Network(TINY))
+    fresh = Network(TINY).init(jax.random.PRNGKey(c.seed))
     jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
     jax.tree.map(np.testing.assert_array_equal, params["overlap"], saved["overlap"])
     jax.tree.map(np.testing.assert_array_equal, params["descriptor"], fresh["descriptor"])
     c.stages = "1,3"
     with pytest.raises(checkpointing.CheckpointMismatchError, match="descriptor"):
-        loop._initial_params(c, TINY, loop.Network(TINY))
+        loop.initial_params(c, TINY, Network(TINY))
     wider = TINY.replace(encoder=dataclasses.replace(TINY.encoder, out_channels=64))
     checkpointing.export_pretrained(
-        tmp_path / "wider", wider, loop.Network(wider).init(jax.random.PRNGKey(0)), {}
+        tmp_path / "wider", wider, Network(wider).init(jax.random.PRNGKey(0)), {}
     )
     c.init_from, c.stages = str(tmp_path / "wider"), "1,2,3"
     with pytest.raises(checkpointing.CheckpointMismatchError, match="encoder"):
-        loop._initial_params(c, TINY, loop.Network(TINY))
+        loop.initial_params(c, TINY, Network(TINY))

@@ -28,7 +28,7 @@ import numpy as np
 from c2f_jax.model import Network
 from c2f_jax.overlap import overlap_score
 from c2f_jax.training import checkpointing as ckpt_lib
-from c2f_jax.training import steps
+from c2f_jax.training import fitting, steps
 from c2f_jax.training.cache import ScanSet
 from c2f_jax.training.data import step_rng
 from c2f_jax.training.evaluate import bev_descriptors, descriptors, encode_set
@@ -235,8 +235,6 @@ def run_stage3(
     config, model, net, params, train: ScanSet, val: ScanSet, workdir: Path, log: MetricsLog
 ) -> tuple[dict, dict]:
     """Train the overlap head on frozen features; returns ``(best params, summary)``."""
-    from c2f_jax.training import loop
-
     c = config.stage3
     if c.reinit:
         params = {**params, "overlap": net.init(jax.random.PRNGKey(config.seed + 3))["overlap"]}
@@ -280,13 +278,13 @@ def run_stage3(
         c.get("rank_temperature", 0.05),
     )
     with ckpt_lib.Checkpointer(workdir / "stage3", max_to_keep=c.keep) as ckpt:
-        abstract = loop._abstract(fresh)
-        state = loop._restore_or_init(ckpt, fresh)
-        state = loop._fit(
+        abstract = fitting.abstract_shapes(fresh)
+        state = fitting.restore_or_init(ckpt, fresh)
+        state = fitting.fit(
             3, c, state, step, next_batch, validate, best_key, ckpt, log, workdir, c.batch_size
         )
-        best, summary = loop._stage_result(ckpt, abstract, 3, best_key, tic)
-    loop._export(config, model, best, summary)
+        best, summary = fitting.stage_result(ckpt, abstract, 3, best_key, tic)
+    fitting.export_best(config, model, best, summary)
     return best, summary
 
 
