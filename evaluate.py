@@ -156,6 +156,13 @@ flags.DEFINE_float(
     "The Scan Context distance's weight in --select_context_extra. Default: RecognizerConfig's "
     "(2).",
 )
+flags.DEFINE_list(
+    "pose_yaws",
+    None,
+    "cf with the tie-break: degrees (comma-separated) searched about the match's heading for the "
+    "closure's relative pose (heading and translation); empty: off. Default: RecognizerConfig's "
+    "(-9 to 9 in steps of 1.5).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")
@@ -179,6 +186,7 @@ def main(argv):
         ("verify_shifts", "metres"),
         ("oblique", "degrees"),
         ("align_yaws", "degrees"),
+        ("pose_yaws", "degrees"),
     ):
         if given.get(name) is not None:
             try:

@@ -125,6 +125,17 @@ def table(runs: dict[str, dict]) -> str:
             "\nheading of the right CF matches, error median / 95th percentile (deg) / % within "
             "10 deg: " + "; ".join(cells)
         )
+    moved = {n: m["translation_error"] for n, m in runs.items() if m.get("translation_error")}
+    cells = [
+        f"{n} {e['median_m']:.2f} / {e['p95_m']:.2f} / {100 * e['within_2_m']:.1f}"
+        for n, e in moved.items()
+        if e["count"]
+    ]
+    if cells:
+        lines.append(
+            "translation of the right CF matches, error median / 95th percentile (m) / % within "
+            "2 m: " + "; ".join(cells)
+        )
     return "\n".join(lines)
 
 

@@ -94,6 +94,8 @@ TURN_OPTIONS = {
     "distance + --select-context-weight x Scan Context distance, the first K of that verified "
     "(0: off, the paper)",
     "select_context_weight": "the Scan Context distance's weight in --select-context-extra",
+    "pose_yaws": "degrees searched about the match's heading for its relative pose (default: -9 "
+    "to 9 in steps of 1.5; none: off)",
 }
 
 

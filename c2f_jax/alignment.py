@@ -73,10 +73,10 @@ def view_spectra(images: jax.Array) -> jax.Array:
 
 
 @jax.jit
-def phase_offsets(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(shift [M, 2] cells, peak [M])``: for each candidate's packed structure image
-    ``[M, S, S / 8]``, the translation of the sharpest phase-correlation peak over the query's
-    views (``spectra`` of :func:`view_spectra`) and that peak."""
+def phase_peaks(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(view [M], shift [M, 2] cells, peak [M])``: for each candidate's packed structure image
+    ``[M, S, S / 8]``, the query view (a row of ``spectra``, :func:`view_spectra`) whose phase
+    correlation with it peaks highest, the translation of that peak and the peak."""
     size = packed.shape[-2]
     shape = (2 * size, 2 * size)
     cand = jnp.fft.rfft2(unpack(packed, size).astype(jnp.float32), s=shape)
@@ -84,18 +84,33 @@ def phase_offsets(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax
     corr = jnp.fft.irfft2(cross / (jnp.abs(cross) + 1e-3), s=shape)  # [M, V, 2S, 2S]
     flat = corr.reshape(corr.shape[0], -1)
     best = jnp.argmax(flat, axis=1)
-    cell = best % (shape[0] * shape[1])
+    view, cell = best // (shape[0] * shape[1]), best % (shape[0] * shape[1])
     shift = jnp.stack([cell // shape[1], cell % shape[1]], axis=-1)
     shift = (shift + size) % (2 * size) - size
-    return shift, jnp.take_along_axis(flat, best[:, None], axis=1)[:, 0]
+    return view, shift, jnp.take_along_axis(flat, best[:, None], axis=1)[:, 0]
+
+
+@jax.jit
+def phase_offsets(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(shift [M, 2] cells, peak [M])`` of :func:`phase_peaks`: the translation of the
+    sharpest phase-correlation peak over the query's views, and that peak."""
+    _, shift, peak = phase_peaks(spectra, packed)
+    return shift, peak
+
+
+def shift_metres(shift: np.ndarray, voxel: VoxelConfig, size: int) -> np.ndarray:
+    """``[..., 2]`` cell shifts of :func:`phase_offsets` on ``size``-cell images -> ``[..., 2]``
+    metres along the candidate's x and y: where the query's sensor lies in the candidate's frame
+    (when it is the same place)."""
+    cell = np.array(
+        [(voxel.x_range[1] - voxel.x_range[0]) / size, (voxel.y_range[1] - voxel.y_range[0]) / size]
+    )
+    return np.asarray(shift) * cell
 
 
 def offset_metres(shift: np.ndarray, voxel: VoxelConfig, size: int) -> np.ndarray:
     """``[M, 2]`` cell shifts of :func:`phase_offsets` on ``size``-cell images -> ``[M]`` m."""
-    cell = np.array(
-        [(voxel.x_range[1] - voxel.x_range[0]) / size, (voxel.y_range[1] - voxel.y_range[0]) / size]
-    )
-    return np.linalg.norm(np.asarray(shift) * cell, axis=-1)
+    return np.linalg.norm(shift_metres(shift, voxel, size), axis=-1)
 
 
 def near_ties(taus: np.ndarray, margin: float, most: int = MAX_TIES) -> np.ndarray:

@@ -66,7 +66,8 @@ class EvalConfig:
     ``context_weight``: tau minus this times the Scan Context distance ranks; ``verify_views``:
     query views verified per candidate, nearest its Scan Context heading (0: all);
     ``select_context_extra`` / ``select_context_weight``: the descriptor's first ``k`` and that
-    many more re-ranked with the weighted Scan Context distance, the first ``k`` verified (0: off; see
+    many more re-ranked with the weighted Scan Context distance, the first ``k`` verified (0: off);
+    ``pose_yaws``: degrees searched about the match's heading for its relative pose (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -102,6 +103,7 @@ class EvalConfig:
     verify_views: int = RecognizerConfig.verify_views
     select_context_extra: int = RecognizerConfig.select_context_extra
     select_context_weight: float = RecognizerConfig.select_context_weight
+    pose_yaws: tuple[float, ...] = RecognizerConfig.pose_yaws
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -136,7 +138,8 @@ class RunRecord:
     def stacked(self) -> dict[str, np.ndarray]:
         """``queries [Q]``, ``candidates/distances/taus/ranking/ranking_scores [Q, R]``, ``accepted [Q]``
         (and ``context_distances``, ``context_shifts [Q, R]`` when the recognizer fused Scan
-        Context, ``view_taus [Q, R, T]`` and ``headings [Q, R]`` when it verified)."""
+        Context, ``view_taus [Q, R, T]`` and ``headings [Q, R]`` when it verified,
+        ``translations [Q, 2]`` when it aligned structure)."""
         rs = self.answered
         out = {"queries": np.asarray([r.index for r in rs], np.int64)}
         for key in ("candidates", "distances", "taus", "ranking", "ranking_scores"):
@@ -148,6 +151,8 @@ class RunRecord:
             if rs and all(getattr(r, key) is not None for r in rs):
                 stacked = np.stack([getattr(r, key) for r in rs])
                 out[key] = stacked.astype(np.float32) if key == "view_taus" else stacked
+        if rs and all(r.translation is not None for r in rs):
+            out["translations"] = np.stack([r.translation for r in rs])
         return out
 
 
@@ -235,6 +240,7 @@ RUNTIME_LABELS = {
     "verify": "Pairwise overlap estimation (per query)",
     "align": "Structure alignment of near ties (per query)",
     "context": "Scan Context in the selection and ranking (per query)",
+    "pose": "Relative pose of the match (per query)",
     "prepare": "Overlap entry of the new scan (database side)",
 }
 
@@ -276,7 +282,8 @@ def compute_metrics(
     """Recall@N, Recall@1%, PR figures for AD and this run's mode, the K ablation, the
     operating point (precision / recall of the accepted closures at the threshold) and, with
     ``poses`` and estimated headings, ``heading_error`` (:func:`~c2f_jax.metrics.heading_errors`
-    of the revisit queries ranked right).
+    of the revisit queries ranked right), and with estimated translations ``translation_error``
+    (:func:`~c2f_jax.metrics.translation_errors`, the same queries).
 
     ``precision=False``: Recall and the K ablation only, for a run that searched only the
     queries with a revisit (``run_sequence(queries=...)``), where precision means nothing."""
@@ -303,6 +310,10 @@ def compute_metrics(
     if poses is not None and "headings" in s:
         out["heading_error"] = metrics.heading_errors(
             poses, q, s["ranking"][:, 0], s["headings"][:, 0], correct & has
+        )
+    if poses is not None and "translations" in s:
+        out["translation_error"] = metrics.translation_errors(
+            poses, q, s["ranking"][:, 0], s["translations"], correct & has
         )
     if not precision:
         return out
@@ -461,6 +472,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         verify_views=config.verify_views,
         select_context_extra=config.select_context_extra,
         select_context_weight=config.select_context_weight,
+        pose_yaws=config.pose_yaws,
     )
 
 

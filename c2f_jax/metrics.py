@@ -116,6 +116,37 @@ def heading_errors(
     }
 
 
+def relative_translation(poses: np.ndarray, queries, matches) -> np.ndarray:
+    """``[Q, 2]`` metres: where each query's sensor lies in its match's sensor frame (x, y of
+    the match's inverse pose applied to the query's position), from ``poses`` ``[N, 4, 4]``
+    sensor -> world."""
+    poses = np.asarray(poses, np.float64)
+    q, m = poses[np.asarray(queries)], poses[np.asarray(matches)]
+    offset = q[:, :3, 3] - m[:, :3, 3]
+    return np.einsum("nji,nj->ni", m[:, :3, :3], offset)[:, :2]
+
+
+def translation_errors(
+    poses: np.ndarray, queries, matches, translations, correct: np.ndarray
+) -> dict[str, float | int]:
+    """Error (metres, in the plane) of estimated ``translations`` ``[Q, 2]`` of the ``correct``
+    ``[Q]`` matches against :func:`relative_translation`: ``count``, ``median_m``, ``p95_m``,
+    ``within_2_m`` (fraction); ``nan`` where no correct match has a translation."""
+    translations = np.asarray(translations, np.float64).reshape(-1, 2)
+    keep = np.asarray(correct, bool) & np.isfinite(translations).all(axis=1)
+    true = relative_translation(poses, np.asarray(queries)[keep], np.asarray(matches)[keep])
+    error = np.linalg.norm(translations[keep] - true, axis=1)
+    if not len(error):
+        return {"count": 0, "median_m": float("nan"), "p95_m": float("nan"),
+                "within_2_m": float("nan")}  # fmt: skip
+    return {
+        "count": int(len(error)),
+        "median_m": float(np.median(error)),
+        "p95_m": float(np.percentile(error, 95)),
+        "within_2_m": float(np.mean(error <= 2.0)),
+    }
+
+
 def match_correct(
     positions_2d: np.ndarray, queries: np.ndarray, candidates: np.ndarray, radius: float = RADIUS
 ) -> np.ndarray:

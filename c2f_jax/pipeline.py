@@ -12,6 +12,7 @@ Modes: ``ad`` (descriptor distance only), ``cf`` (coarse-to-fine: verify the top
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from pathlib import Path
@@ -33,7 +34,9 @@ __all__ = [
     "QueryResult", "RecognizerConfig", "context_order", "descriptor_similarity",
 ]  # fmt: skip
 
-STAGES = ("voxelize", "encode", "describe", "select", "verify", "align", "context", "prepare")
+STAGES = (
+    "voxelize", "encode", "describe", "select", "verify", "align", "context", "pose", "prepare",
+)  # fmt: skip
 
 
 def context_order(distances, context_distances, weight: float) -> np.ndarray:
@@ -76,8 +79,14 @@ class PlaceRecognizer:
         self.config = config
         self.model_config = network.config
         kernels = search_kernels(network)
-        self._select, self._verify_at, self._prepare = kernels[:3]
-        self._structure, self._structure_views, self._align_at, self._verify_pairs_at = kernels[3:]
+        self._select, self._verify_at, self._prepare = (
+            kernels.select,
+            kernels.verify_at,
+            kernels.prepare,
+        )
+        self._verify_pairs_at = kernels.verify_pairs_at
+        self._structure, self._structure_views = kernels.structure, kernels.structure_views
+        self._align_at, self._pose_at = kernels.align_at, kernels.pose_at
         self._store = GrowingStore(max(config.initial_capacity, config.depth))
         pooled = self.model_config.descriptor.turns
         if pooled > 1 and config.describe_turns > 1:
@@ -134,6 +143,10 @@ class PlaceRecognizer:
         headings = [360.0 * t / turns for t in range(turns)] + [0.0] * shifts
         headings = np.array(headings + [-a for a in config.oblique])
         self._view_headings = metrics.wrap_degrees(headings)
+        # the tie-break's structure views: the quarter turns of the scan's image, the oblique
+        # views, the align_yaws views (a view turned by a shows the query's heading as -a)
+        turned = [-a for a in (*config.oblique, *align_yaws)]
+        self._structure_headings = metrics.wrap_degrees([0.0, 90.0, 180.0, 270.0, *turned])
         if config.verify_views > len(headings):
             raise ValueError(
                 f"verify_views={config.verify_views}: the query has only {len(headings)} "
@@ -233,7 +246,8 @@ class PlaceRecognizer:
         timings: dict[str, float] = {}
         _, _, query_views, probed = self._embed_query(scan, timings)
         exclude = self.config.exclude if exclude is None else exclude
-        return self._search(query_views, probed, len(self), len(self) - exclude, timings)
+        result = self._search(query_views, probed, len(self), len(self) - exclude, timings)
+        return self._with_pose(scan, probed, result, timings)
 
     def process(self, scan) -> QueryResult:
         """Online step: query the scan against ``[0, len - exclude)``, then insert it."""
@@ -241,8 +255,40 @@ class PlaceRecognizer:
         feat, keys, query_views, probed = self._embed_query(scan, timings)
         index = len(self)
         result = self._search(query_views, probed, index, index - self.config.exclude, timings)
+        result = self._with_pose(scan, probed, result, timings)
         self._insert(feat, keys, timings)
         return result
+
+    def _with_pose(self, scan, probed: dict, result: QueryResult, timings) -> QueryResult:
+        """``result`` with the relative pose of its match when aligning (else ``result``
+        itself): the ``translation`` of the query's structure view (every 15 degrees) that
+        aligns best with the match's, and with ``pose_yaws`` the heading (``headings[0]``) and
+        translation of the best of the views turned by those angles about two headings, that
+        view's and the estimated one."""
+        if not self.config.aligns or result.match < 0:
+            return result
+        structures = self._store.data["structure"]
+        voxel, size = self.model_config.voxel, structures.shape[-2]
+        view, shift, _ = self._align(
+            probed["structure_views"], np.array([result.match]), timings, "pose"
+        )
+        translation = alignment.shift_metres(shift[0], voxel, size)
+        if not (self.config.pose_yaws and result.headings is not None):
+            return dataclasses.replace(result, translation=translation)
+        centres = [self._structure_headings[view[0]], float(result.headings[0])]
+        centres = [c for c in centres if np.isfinite(c)]
+        yaws = (np.asarray(centres)[:, None] + np.asarray(self.config.pose_yaws)).ravel()
+        moves = np.zeros((len(yaws), 3), np.float32)
+        moves[:, 2] = np.radians(-yaws)  # a move by -h shows the query's points turned by h
+        points = getattr(scan, "points", scan)
+        source = str(getattr(scan, "source", "scan"))
+        bevs = _timed(timings, "pose", voxelize_scan_shifted, points, moves, voxel, source)
+        idx = jnp.asarray([result.match], np.int32)
+        best, shift, _ = _timed(timings, "pose", self._pose_at, bevs, structures, idx)
+        headings = result.headings.copy()
+        headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
+        translation = alignment.shift_metres(np.asarray(shift)[0], voxel, size)
+        return dataclasses.replace(result, headings=headings, translation=translation)
 
     def _embed_query(self, scan, timings):
         """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV
@@ -392,19 +438,22 @@ class PlaceRecognizer:
         rows = np.flatnonzero(alignment.near_ties(taus, cfg.tie_margin))
         offsets, peaks = np.full(len(pool), np.inf), np.full(len(pool), np.nan)
         if len(rows) > 1:
-            idx = np.zeros(1 << (len(rows) - 1).bit_length(), np.int32)  # 2, 4 or 8 rows
-            idx[: len(rows)] = pool[rows]
-            structures = self._store.data["structure"]
-            shift, peak = _timed(
-                timings, "align", self._align_at, spectra, structures, jnp.asarray(idx)
-            )
-            shift = np.asarray(shift)[: len(rows)]
-            size = structures.shape[-2]
+            _, shift, peaks[rows] = self._align(spectra, pool[rows], timings)
+            size = self._store.data["structure"].shape[-2]
             offsets[rows] = alignment.offset_metres(shift, self.model_config.voxel, size)
-            peaks[rows] = np.asarray(peak)[: len(rows)]
         return alignment.tie_break(
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
+
+    def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align"):
+        """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure views against the
+        database scans ``rows`` ``[M]``: ``(view [M], shift [M, 2] cells, peak [M])``, in calls
+        padded to 2, 4 or 8 rows (a few compiled shapes)."""
+        idx = np.zeros(max(2, 1 << (len(rows) - 1).bit_length()), np.int32)
+        idx[: len(rows)] = rows
+        structures = self._store.data["structure"]
+        out = _timed(timings, stage, self._align_at, spectra, structures, jnp.asarray(idx))
+        return tuple(np.asarray(part)[: len(rows)] for part in out)
 
     def _context_curves(self, context, pool: np.ndarray, timings):
         """Scan Context of the query (``context`` ``[R, S]``) against the database rows

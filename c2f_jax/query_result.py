@@ -11,12 +11,15 @@ import numpy as np
 @dataclass(frozen=True)
 class LoopClosure:
     """``tau``: the match's score; ``heading``: the query's estimated heading relative to the
-    match (degrees, counter-clockwise, ``nan`` if unknown), an initial guess for registration."""
+    match (degrees, counter-clockwise, ``nan`` if unknown); ``translation``: the query's sensor
+    in the match's frame (metres, x ahead, y left; ``nan`` if unknown). Together: an initial
+    guess of the relative pose for registration."""
 
     query: int
     match: int
     tau: float
     heading: float = float("nan")
+    translation: tuple[float, float] = (float("nan"), float("nan"))
 
 
 @dataclass
@@ -37,6 +40,9 @@ class QueryResult:
     counter-clockwise, in (-180, 180]): the heading of its best verified view (45-degree
     steps), refined, when scans keep their Scan Context, to the best column shift within 25
     degrees of it (6-degree sectors; :func:`~c2f_jax.baselines.scan_context.heading_near`).
+    ``translation`` ``[2]`` (``cf`` with the structure tie-break): where the query's sensor lies
+    in the match's frame, metres (x, y), from the phase correlation of their structure images
+    (:func:`~c2f_jax.alignment.shift_metres`; cells of 100 m / 128 with the ``small`` grid).
     """
 
     index: int
@@ -53,6 +59,7 @@ class QueryResult:
     context_shifts: np.ndarray | None = None
     view_taus: np.ndarray | None = None
     headings: np.ndarray | None = None
+    translation: np.ndarray | None = None
 
     @property
     def match(self) -> int:
@@ -67,4 +74,6 @@ class QueryResult:
         if not self.accepted:
             return None
         heading = float("nan") if self.headings is None else float(self.headings[0])
-        return LoopClosure(self.index, self.match, self.score, heading)
+        nan = float("nan")
+        x, y = (nan, nan) if self.translation is None else map(float, self.translation)
+        return LoopClosure(self.index, self.match, self.score, heading, (x, y))

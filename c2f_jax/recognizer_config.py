@@ -12,6 +12,7 @@ from c2f_jax.config import TURNS
 MODES = ("ad", "cf", "exhaustive")
 
 ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 headings between views
+POSE_YAWS = tuple(float(a) for a in np.arange(-9.0, 9.01, 1.5))  # 13 turns about the heading
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,15 @@ class RecognizerConfig:
     ``candidates`` and ``distances`` stay the descriptor's ranking (``ad`` figures unchanged);
     ``taus`` is set where a candidate was verified. Costs ``select_context_extra`` more Scan
     Context distances per query.
+    ``pose_yaws`` (``cf`` with the tie-break; degrees, default :data:`POSE_YAWS`, -9 to 9 in
+    steps of 1.5; ``()``: off): the relative pose of the match, an initial guess for
+    registration. The query is voxelized turned by each of these angles about two headings, the
+    estimated one and that of its structure view (every 15 degrees) aligning best with the
+    match, and the view whose structure's phase correlation with the match's peaks highest gives
+    the heading (``headings[0]``, :attr:`LoopClosure.heading`) and the translation
+    (:attr:`QueryResult.translation`). Off, the translation is that best structure view's and the
+    heading stays the verified view's, refined by Scan Context. Costs one voxelization per angle
+    and their FFTs, once per query; the ranking is unchanged.
     """
 
     mode: str = "cf"
@@ -127,6 +137,7 @@ class RecognizerConfig:
     verify_views: int = 0
     select_context_extra: int = 10
     select_context_weight: float = 2.0
+    pose_yaws: tuple[float, ...] = POSE_YAWS
 
     def __post_init__(self):
         for name, unit in (
@@ -134,6 +145,7 @@ class RecognizerConfig:
             ("verify_shifts", "metres"),
             ("oblique", "degrees"),
             ("align_yaws", "degrees"),
+            ("pose_yaws", "degrees"),
         ):
             given = getattr(self, name)
             values = tuple(float(v) for v in np.atleast_1d(np.asarray(given, np.float64)))

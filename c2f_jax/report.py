@@ -38,28 +38,33 @@ def results_dir(config: EvalConfig, name: str) -> Path:
 def write_closures(
     path: Path, record: RunRecord, positions_2d: np.ndarray | None, radius: float
 ) -> Path:
-    """Accepted closures as CSV: ``query, match, tau, heading, distance, correct`` (``tau``: the
-    score; ``heading``: the estimated relative heading in degrees, blank if unknown; distance and
-    correct blank without poses)."""
+    """Accepted closures as CSV: ``query, match, tau, heading, x, y, distance, correct``
+    (``tau``: the score; ``heading``: the estimated relative heading in degrees; ``x, y``: the
+    query's sensor in the match's frame, metres; blank if unknown; distance and correct blank
+    without poses)."""
     rows = [r for r in record.answered if r.accepted]
     q = np.asarray([r.index for r in rows], np.int64)
     m = np.asarray([r.match for r in rows], np.int64)
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["query", "match", "tau", "heading", "distance", "correct"])
+        writer.writerow(["query", "match", "tau", "heading", "x", "y", "distance", "correct"])
         if positions_2d is not None and len(rows):
             dist = metrics.match_distance(positions_2d, q, m)
             correct = dist <= radius
         else:
             dist, correct = [None] * len(rows), [None] * len(rows)
         for r, d, c in zip(rows, dist, correct):
-            heading = r.closure.heading
+            closure = r.closure
+            x, y = closure.translation
             writer.writerow(
                 [
                     r.index,
                     r.match,
                     f"{r.score:.6f}",
-                    f"{heading:.1f}" if np.isfinite(heading) else "",
+                    *(
+                        f"{v:.{n}f}" if np.isfinite(v) else ""
+                        for v, n in ((closure.heading, 1), (x, 2), (y, 2))
+                    ),
                     "" if d is None else f"{d:.3f}",
                     "" if c is None else int(c),
                 ]
@@ -114,6 +119,12 @@ def summary_table(name: str, result: dict[str, Any], runtime: list[dict[str, Any
                 f"heading of the {h['count']} right matches: error median {h['median_deg']:.1f} "
                 f"deg, 95th percentile {h['p95_deg']:.1f}, within 10 deg "
                 f"{_fmt(h['within_10_deg']).strip()}%"
+            )
+        if m.get("translation_error", {}).get("count"):
+            e = m["translation_error"]
+            lines.append(
+                f"translation of the {e['count']} right matches: error median {e['median_m']:.2f} "
+                f"m, 95th percentile {e['p95_m']:.2f}, within 2 m {_fmt(e['within_2_m']).strip()}%"
             )
         best = [(k, m[k]) for k in ("cf", "exhaustive") if k in m] or [("ad", m["ad"])]
         key, best_m = best[0]

@@ -4,6 +4,8 @@ images and their alignment."""
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,17 @@ import jax.numpy as jnp
 from c2f_jax import alignment
 from c2f_jax.compact import compress
 from c2f_jax.retrieval import select_candidates
+
+
+class SearchKernels(NamedTuple):
+    select: Callable
+    verify_at: Callable
+    verify_pairs_at: Callable
+    prepare: Callable
+    structure: Callable
+    structure_views: Callable
+    align_at: Callable
+    pose_at: Callable
 
 
 @functools.lru_cache(maxsize=8)
@@ -55,7 +68,16 @@ def search_kernels(network):
 
     @jax.jit
     def align_at(spectra, structures, idx):
-        """:func:`~c2f_jax.alignment.phase_offsets` against the database rows ``idx``."""
-        return alignment.phase_offsets(spectra, jnp.take(structures, idx, axis=0))
+        """:func:`~c2f_jax.alignment.phase_peaks` against the database rows ``idx``."""
+        return alignment.phase_peaks(spectra, jnp.take(structures, idx, axis=0))
 
-    return select, verify_at, prepare, structure, structure_views, align_at, verify_pairs_at
+    @jax.jit
+    def pose_at(bevs, structures, idx):
+        """:func:`~c2f_jax.alignment.phase_peaks` of the query's views ``bevs`` ``[Y, X, Y,
+        Z]`` (turned by the searched yaws) against the database rows ``idx``."""
+        spectra = alignment.view_spectra(alignment.structure_image(bevs, network.config.voxel))
+        return alignment.phase_peaks(spectra, jnp.take(structures, idx, axis=0))
+
+    return SearchKernels(
+        select, verify_at, verify_pairs_at, prepare, structure, structure_views, align_at, pose_at
+    )

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from toyseq import ToySequence, tiny_network
 
-from c2f_jax import alignment
+from c2f_jax import alignment, metrics
 from c2f_jax.config import get_config
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 from c2f_jax.training.synthetic import SyntheticSequence
@@ -42,7 +42,8 @@ def test_structure_image_keeps_columns_above_the_ground_and_pools():
 @pytest.mark.parametrize("turn", [0, 2])
 def test_phase_offsets_measure_the_sensor_distance(turn):
     """Scans of one place 8 m apart, the query seen as it is or from the other lane driving
-    back: the offset of the best view is that distance, a far-off place's is not."""
+    back: the offset of the best view is that distance, a far-off place's is not, and the
+    shift puts the query's sensor where the poses do in the candidate's frame."""
     seq = SyntheticSequence(num_scans=60, seed=1, spacing=2.0, density=600)
     voxel = SMALL.voxel
 
@@ -60,6 +61,9 @@ def test_phase_offsets_measure_the_sensor_distance(turn):
     true = np.linalg.norm(seq.positions_2d[cands] - seq.positions_2d[query], axis=1)
     np.testing.assert_allclose(metres, true, atol=1.5)
     assert (np.asarray(peak) > 0.1).all()
+    where = alignment.shift_metres(np.asarray(shift)[0], voxel, 128)
+    pose_says = metrics.relative_translation(seq.poses, [query], cands[:1])[0]
+    np.testing.assert_allclose(where, pose_says, atol=1.0)
 
 
 @settings(max_examples=50, deadline=None)

@@ -39,7 +39,7 @@ def toy_run(tmp_path_factory):
             toy_config(tmp, threshold=threshold, **plain), sequence=seq
         )
     closures = [
-        (r.index, r.match, r.score, r.headings[0])
+        (r.index, r.match, r.score, r.headings[0], tuple(r.translation))
         for r in online
         if r.num_database and r.score >= threshold
     ]
@@ -96,6 +96,10 @@ def test_metrics_match_the_rankings_on_disk(toy_run):
     revisit = metrics.revisits(seq.positions_2d, 10)[ranks["queries"]]
     assert heading["count"] == int((right[:, 0] & revisit).sum()) > 0
     assert 0.0 <= heading["median_deg"] <= heading["p95_deg"] <= 180.0
+    moved = m["translation_error"]  # the same queries, each with a translation
+    assert moved["count"] == heading["count"]
+    assert moved["median_m"] <= 3.125  # one cell of the tiny grid; a flipped sign: metres off
+    assert ranks["translations"].shape == (len(ranks["queries"]), 2)
     views = ranks["view_taus"]  # the recognizer's ten query views, the K verified filled
     assert views.shape == (*ranks["taus"].shape, 10) and views.dtype == np.float32
     np.testing.assert_allclose(views[:, :4].max(-1), ranks["taus"][:, :4], atol=1e-6)
@@ -113,11 +117,12 @@ def test_closures_csv_equals_the_online_loop(toy_run):
     with (folder / "closures.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(online) == result["closures"] > 0
-    for row, (query, match, tau, heading) in zip(rows, online):
+    for row, (query, match, tau, heading, translation) in zip(rows, online):
         assert (int(row["query"]), int(row["match"])) == (query, match)
         assert float(row["tau"]) == pytest.approx(tau, abs=1e-6)
         assert float(row["heading"]) == pytest.approx(heading, abs=0.05)
-        assert heading / 6.0 == pytest.approx(round(heading / 6.0))  # Scan Context's sectors
+        assert (float(row["x"]), float(row["y"])) == pytest.approx(translation, abs=0.006)
+        assert heading / 1.5 == pytest.approx(round(heading / 1.5))  # pose_yaws' steps
         dist = np.linalg.norm(seq.positions_2d[query] - seq.positions_2d[match])
         assert float(row["distance"]) == pytest.approx(dist, abs=1e-3)
         assert int(row["correct"]) == int(dist <= 10.0)

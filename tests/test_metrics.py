@@ -184,3 +184,34 @@ def test_heading_errors_count_only_the_correct_matches_with_a_heading():
     assert out["within_10_deg"] == pytest.approx(2 / 3)
     wrong = metrics.heading_errors(poses, queries, matches, headings, np.array([0, 0, 0, 1], bool))
     assert wrong["count"] == 0 and np.isnan(wrong["median_deg"])
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.floats(-180, 180),
+    st.floats(-20, 20),
+    st.floats(-20, 20),
+    st.floats(-np.pi, np.pi),
+    st.floats(-100, 100),
+)
+def test_relative_translation_is_the_query_in_the_matchs_frame(yaw_m, dx, dy, tilt, far):
+    """A query placed at ``(dx, dy)`` in the match's own frame (x ahead, y left), in a world
+    frame tilted arbitrarily and moved ``far`` away: its relative translation is ``(dx, dy)``."""
+    ct, st_ = np.cos(tilt), np.sin(tilt)
+    world = np.array([[1, 0, 0], [0, ct, -st_], [0, st_, ct]])
+    match = _yawed(yaw_m, world, (far, 2.0, -far))
+    query = _yawed(yaw_m + 40.0, world)
+    query[:3, 3] = match[:3, 3] + match[:3, :3] @ np.array([dx, dy, 0.0])
+    got = metrics.relative_translation(np.stack([query, match]), [0], [1])[0]
+    np.testing.assert_allclose(got, [dx, dy], atol=1e-6)
+
+
+def test_translation_errors_count_only_the_correct_matches_with_a_translation():
+    poses = np.stack([_yawed(0.0, np.eye(3), xyz) for xyz in ((0, 0, 0), (3, 4, 0), (0, -6, 0))])
+    queries, matches = np.array([1, 2, 2]), np.array([0, 0, 1])
+    estimates = np.array([[3.0, 5.0], [0.5, -6.0], [np.nan, np.nan]])  # errors 1, 0.5, unknown
+    out = metrics.translation_errors(poses, queries, matches, estimates, np.ones(3, bool))
+    assert out["count"] == 2 and out["median_m"] == pytest.approx(0.75)
+    assert out["within_2_m"] == 1.0
+    wrong = metrics.translation_errors(poses, queries, matches, estimates, np.zeros(3, bool))
+    assert wrong["count"] == 0 and np.isnan(wrong["median_m"])

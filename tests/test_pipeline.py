@@ -748,3 +748,30 @@ def test_verify_views_verifies_each_candidate_against_the_views_nearest_its_head
         PlaceRecognizer(net, params, dataclasses.replace(base, verify_views=8))
     with pytest.raises(ValueError, match="verify_views"):
         RecognizerConfig(mode="ad", verify_views=2)
+
+
+@pytest.mark.parametrize(
+    "heading, x, y", [(0.0, 6.0, 0.0), (180.0, -3.0, 4.0), (30.0, 5.0, -5.0), (-100.0, -2.0, -7.0)]
+)
+def test_the_closure_pose_is_the_querys_sensor_in_the_matchs_frame(heading, x, y):
+    """The query is database scan 3 seen from a sensor at ``(x, y)`` in scan 3's frame, turned
+    by ``heading``: its translation is ``(x, y)`` within a cell of the structure image (3.1 m
+    on the tiny grid) and, searched over ``pose_yaws``, its heading is found within a step
+    (1.5 degrees), though the untrained network's own estimate is anywhere; without the search
+    the translation holds, from the best structure view."""
+    net, params = tiny_network()
+    cloud = np.asarray(toy()[1][3].points, np.float32)[:, :3]
+    query = _turned_points(cloud - np.array([x, y, 0.0], np.float32), -heading)
+    searched = RecognizerConfig(mode="cf", k=4, exclude=0, threshold=-1.0)
+    for config in (searched, dataclasses.replace(searched, pose_yaws=())):
+        rec = PlaceRecognizer(net, params, config)
+        rec.add(cloud)
+        closure = rec.query(query).closure
+        assert closure.match == 0
+        np.testing.assert_allclose(closure.translation, (x, y), atol=3.2)
+        if config.pose_yaws:
+            assert abs(metrics.wrap_degrees(closure.heading - heading)) <= 1.5
+    ad = PlaceRecognizer(net, params, dataclasses.replace(searched, mode="ad"))
+    ad.add(cloud)
+    closure = ad.query(query).closure
+    assert np.isnan(closure.translation).all() and np.isnan(closure.heading)  # no structure

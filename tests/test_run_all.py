@@ -36,6 +36,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         verify_views=0,
         select_context_extra=0,
         select_context_weight=2.0,
+        pose_yaws=(),
         render_workers=1,
         out=tmp_path,
     )
@@ -81,6 +82,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"tie_margin": 0.05},
         {"tie_peak_weight": 5.0},
         {"select_oblique": True},
+        {"pose_yaws": (-3.0, 0.0, 3.0)},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
