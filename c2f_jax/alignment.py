@@ -73,10 +73,15 @@ def view_spectra(images: jax.Array) -> jax.Array:
 
 
 @jax.jit
-def phase_peaks(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """``(view [M], shift [M, 2] cells, peak [M])``: for each candidate's packed structure image
-    ``[M, S, S / 8]``, the query view (a row of ``spectra``, :func:`view_spectra`) whose phase
-    correlation with it peaks highest, the translation of that peak and the peak."""
+def phase_peaks(
+    spectra: jax.Array, packed: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``(view [M], shift [M, 2] cells, peak [M], fraction [M, 2])``: for each candidate's packed
+    structure image ``[M, S, S / 8]``, the query view (a row of ``spectra``,
+    :func:`view_spectra`) whose phase correlation with it peaks highest, the translation of that
+    peak (whole cells), the peak, and the sub-cell part of the translation in [-1, 1] (the
+    centroid of the positive correlation in the 3 x 3 cells around the peak): ``shift +
+    fraction`` is the translation to a fraction of a cell."""
     size = packed.shape[-2]
     shape = (2 * size, 2 * size)
     cand = jnp.fft.rfft2(unpack(packed, size).astype(jnp.float32), s=shape)
@@ -85,16 +90,30 @@ def phase_peaks(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.A
     flat = corr.reshape(corr.shape[0], -1)
     best = jnp.argmax(flat, axis=1)
     view, cell = best // (shape[0] * shape[1]), best % (shape[0] * shape[1])
-    shift = jnp.stack([cell // shape[1], cell % shape[1]], axis=-1)
-    shift = (shift + size) % (2 * size) - size
-    return view, shift, jnp.take_along_axis(flat, best[:, None], axis=1)[:, 0]
+    peak_at = jnp.stack([cell // shape[1], cell % shape[1]], axis=-1)
+    steps = jnp.arange(-1, 2)
+    rows = (peak_at[:, 0, None] + steps) % shape[0]  # [M, 3]
+    cols = (peak_at[:, 1, None] + steps) % shape[1]
+    best_view = corr[jnp.arange(corr.shape[0]), view]  # [M, 2S, 2S]
+    around = best_view[jnp.arange(corr.shape[0])[:, None, None], rows[:, :, None], cols[:, None]]
+    weight = jnp.maximum(around, 0.0)  # [M, 3, 3]
+    total = jnp.maximum(weight.sum(axis=(1, 2)), 1e-12)
+    fraction = (
+        jnp.stack(
+            [(weight.sum(axis=2) * steps).sum(axis=1), (weight.sum(axis=1) * steps).sum(axis=1)], -1
+        )
+        / total[:, None]
+    )
+    shift = (peak_at + size) % (2 * size) - size
+    peak = jnp.take_along_axis(flat, best[:, None], axis=1)[:, 0]
+    return view, shift, peak, fraction
 
 
 @jax.jit
 def phase_offsets(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(shift [M, 2] cells, peak [M])`` of :func:`phase_peaks`: the translation of the
     sharpest phase-correlation peak over the query's views, and that peak."""
-    _, shift, peak = phase_peaks(spectra, packed)
+    _, shift, peak, _ = phase_peaks(spectra, packed)
     return shift, peak
 
 

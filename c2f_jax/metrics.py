@@ -105,15 +105,16 @@ def heading_errors(
     keep = np.asarray(correct, bool) & np.isfinite(headings)
     true = relative_heading(poses, np.asarray(queries)[keep], np.asarray(matches)[keep])
     error = np.abs(wrap_degrees(np.asarray(headings)[keep] - true))
-    if not len(error):
-        return {"count": 0, "median_deg": float("nan"), "p95_deg": float("nan"),
-                "within_10_deg": float("nan")}  # fmt: skip
-    return {
-        "count": int(len(error)),
-        "median_deg": float(np.median(error)),
-        "p95_deg": float(np.percentile(error, 95)),
-        "within_10_deg": float(np.mean(error <= 10.0)),
-    }
+    return _error_summary(error, "deg", 10.0)
+
+
+def _error_summary(error: np.ndarray, unit: str, within: float) -> dict[str, float | int]:
+    """``count``, ``median_<unit>``, ``p95_<unit>``, ``within_<within>_<unit>`` (the fraction
+    of ``error`` ``[Q]`` at most ``within``), ``nan`` for an empty ``error``."""
+    stats = (np.median, lambda e: np.percentile(e, 95), lambda e: np.mean(e <= within))
+    names = (f"median_{unit}", f"p95_{unit}", f"within_{within:g}_{unit}")
+    values = [float(f(error)) if len(error) else float("nan") for f in stats]
+    return {"count": int(len(error)), **dict(zip(names, values))}
 
 
 def relative_translation(poses: np.ndarray, queries, matches) -> np.ndarray:
@@ -136,15 +137,7 @@ def translation_errors(
     keep = np.asarray(correct, bool) & np.isfinite(translations).all(axis=1)
     true = relative_translation(poses, np.asarray(queries)[keep], np.asarray(matches)[keep])
     error = np.linalg.norm(translations[keep] - true, axis=1)
-    if not len(error):
-        return {"count": 0, "median_m": float("nan"), "p95_m": float("nan"),
-                "within_2_m": float("nan")}  # fmt: skip
-    return {
-        "count": int(len(error)),
-        "median_m": float(np.median(error)),
-        "p95_m": float(np.percentile(error, 95)),
-        "within_2_m": float(np.mean(error <= 2.0)),
-    }
+    return _error_summary(error, "m", 2.0)
 
 
 def match_correct(

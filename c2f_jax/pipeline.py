@@ -269,10 +269,10 @@ class PlaceRecognizer:
             return result
         structures = self._store.data["structure"]
         voxel, size = self.model_config.voxel, structures.shape[-2]
-        view, shift, _ = self._align(
+        view, shift, _, fraction = self._align(
             probed["structure_views"], np.array([result.match]), timings, "pose"
         )
-        translation = alignment.shift_metres(shift[0], voxel, size)
+        translation = alignment.shift_metres(shift[0] + fraction[0], voxel, size)
         if not (self.config.pose_yaws and result.headings is not None):
             return dataclasses.replace(result, translation=translation)
         centres = [self._structure_headings[view[0]], float(result.headings[0])]
@@ -284,10 +284,10 @@ class PlaceRecognizer:
         source = str(getattr(scan, "source", "scan"))
         bevs = _timed(timings, "pose", voxelize_scan_shifted, points, moves, voxel, source)
         idx = jnp.asarray([result.match], np.int32)
-        best, shift, _ = _timed(timings, "pose", self._pose_at, bevs, structures, idx)
+        best, shift, _, fraction = _timed(timings, "pose", self._pose_at, bevs, structures, idx)
         headings = result.headings.copy()
         headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
-        translation = alignment.shift_metres(np.asarray(shift)[0], voxel, size)
+        translation = alignment.shift_metres(np.asarray(shift + fraction)[0], voxel, size)
         return dataclasses.replace(result, headings=headings, translation=translation)
 
     def _embed_query(self, scan, timings):
@@ -438,7 +438,7 @@ class PlaceRecognizer:
         rows = np.flatnonzero(alignment.near_ties(taus, cfg.tie_margin))
         offsets, peaks = np.full(len(pool), np.inf), np.full(len(pool), np.nan)
         if len(rows) > 1:
-            _, shift, peaks[rows] = self._align(spectra, pool[rows], timings)
+            _, shift, peaks[rows], _ = self._align(spectra, pool[rows], timings)
             size = self._store.data["structure"].shape[-2]
             offsets[rows] = alignment.offset_metres(shift, self.model_config.voxel, size)
         return alignment.tie_break(
@@ -447,8 +447,8 @@ class PlaceRecognizer:
 
     def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align"):
         """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure views against the
-        database scans ``rows`` ``[M]``: ``(view [M], shift [M, 2] cells, peak [M])``, in calls
-        padded to 2, 4 or 8 rows (a few compiled shapes)."""
+        database scans ``rows`` ``[M]``: ``(view [M], shift [M, 2] cells, peak [M], fraction
+        [M, 2])``, in calls padded to 2, 4 or 8 rows (a few compiled shapes)."""
         idx = np.zeros(max(2, 1 << (len(rows) - 1).bit_length()), np.int32)
         idx[: len(rows)] = rows
         structures = self._store.data["structure"]

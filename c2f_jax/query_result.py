@@ -42,7 +42,9 @@ class QueryResult:
     degrees of it (6-degree sectors; :func:`~c2f_jax.baselines.scan_context.heading_near`).
     ``translation`` ``[2]`` (``cf`` with the structure tie-break): where the query's sensor lies
     in the match's frame, metres (x, y), from the phase correlation of their structure images
-    (:func:`~c2f_jax.alignment.shift_metres`; cells of 100 m / 128 with the ``small`` grid).
+    (cells of 100 m / 128 with the ``small`` grid), searched with the match's heading
+    (``headings[0]``) over :attr:`RecognizerConfig.pose_yaws
+    <c2f_jax.recognizer_config.RecognizerConfig>`.
     """
 
     index: int

@@ -43,7 +43,8 @@ def test_structure_image_keeps_columns_above_the_ground_and_pools():
 def test_phase_offsets_measure_the_sensor_distance(turn):
     """Scans of one place 8 m apart, the query seen as it is or from the other lane driving
     back: the offset of the best view is that distance, a far-off place's is not, and the
-    shift puts the query's sensor where the poses do in the candidate's frame."""
+    shift puts the query's sensor where the poses do in the candidate's frame, to a third of a
+    cell with its sub-cell fraction."""
     seq = SyntheticSequence(num_scans=60, seed=1, spacing=2.0, density=600)
     voxel = SMALL.voxel
 
@@ -61,9 +62,15 @@ def test_phase_offsets_measure_the_sensor_distance(turn):
     true = np.linalg.norm(seq.positions_2d[cands] - seq.positions_2d[query], axis=1)
     np.testing.assert_allclose(metres, true, atol=1.5)
     assert (np.asarray(peak) > 0.1).all()
-    where = alignment.shift_metres(np.asarray(shift)[0], voxel, 128)
-    pose_says = metrics.relative_translation(seq.poses, [query], cands[:1])[0]
-    np.testing.assert_allclose(where, pose_says, atol=1.0)
+    near = [14, 13, 11, 15]  # 2-10 m away, off the 0.78 m cells
+    _, whole, _, fraction = alignment.phase_peaks(
+        spectra, alignment.pack(jnp.stack([image(c) for c in near]))
+    )
+    pose_says = metrics.relative_translation(seq.poses, [query] * len(near), near)
+    where = alignment.shift_metres(np.asarray(whole), voxel, 128)
+    np.testing.assert_allclose(where, pose_says, atol=0.8)  # within a cell
+    refined = alignment.shift_metres(np.asarray(whole + fraction), voxel, 128)
+    np.testing.assert_allclose(refined, pose_says, atol=0.25)  # within a third of one
 
 
 @settings(max_examples=50, deadline=None)

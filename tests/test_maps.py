@@ -167,15 +167,17 @@ def test_a_map_with_a_config_this_version_cannot_use_is_refused(tmp_path):
 
 def test_a_map_saved_before_a_config_field_existed_loads_as_it_was_built(tmp_path):
     """A record without ``select_context_extra`` (maps of the thirty-second session) was built
-    by a recognizer that verified the descriptor's first ``k``, and loads as that one."""
+    by a recognizer that verified the descriptor's first ``k``, and loads as that one; one
+    without ``pose_yaws`` (before the thirty-sixth), which changes no match, gets the default."""
     net, params = tiny_network()
     path = built(**BARE).save(tmp_path / "old.npz")
     with np.load(path) as f:
         arrays = {name: f[name] for name in f.files}
     meta = json.loads(str(arrays["meta"]))
-    del meta["recognizer"]["select_context_extra"]
+    del meta["recognizer"]["select_context_extra"], meta["recognizer"]["pose_yaws"]
     arrays["meta"] = np.asarray(json.dumps(meta))
     np.savez(path, **arrays)
     loaded = PlaceRecognizer.load(path, net, params)
     assert loaded.config.select_context_extra == 0 and loaded.config == built(**BARE).config
+    assert loaded.config.pose_yaws == RecognizerConfig.pose_yaws
     assert_same_answers(built(**BARE), loaded)
