@@ -163,6 +163,16 @@ flags.DEFINE_list(
     "closure's relative pose (heading and translation); empty: off. Default: RecognizerConfig's "
     "(-9 to 9 in steps of 1.5).",
 )
+flags.DEFINE_integer(
+    "nearest_scans",
+    None,
+    "cf with --pose_yaws: a match whose translation is longer than --nearest_beyond metres is "
+    "replaced by the nearest (by its translation) of the database scans this many indices "
+    "before and after it; 0: off. Default: RecognizerConfig's (0).",
+)
+flags.DEFINE_float(
+    "nearest_beyond", None, "Metres for --nearest_scans. Default: RecognizerConfig's (7.5)."
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

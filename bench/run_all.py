@@ -96,6 +96,9 @@ TURN_OPTIONS = {
     "select_context_weight": "the Scan Context distance's weight in --select-context-extra",
     "pose_yaws": "degrees searched about the match's heading for its relative pose (default: -9 "
     "to 9 in steps of 1.5; none: off)",
+    "nearest_scans": "a match farther than --nearest-beyond metres is replaced by the nearest of "
+    "the database scans this many indices around it (0: off)",
+    "nearest_beyond": "metres for --nearest-scans",
 }
 
 

@@ -67,7 +67,9 @@ class EvalConfig:
     query views verified per candidate, nearest its Scan Context heading (0: all);
     ``select_context_extra`` / ``select_context_weight``: the descriptor's first ``k`` and that
     many more re-ranked with the weighted Scan Context distance, the first ``k`` verified (0: off);
-    ``pose_yaws``: degrees searched about the match's heading for its relative pose (see
+    ``pose_yaws``: degrees searched about the match's heading for its relative pose;
+    ``nearest_scans`` / ``nearest_beyond``: a match farther than that many metres replaced by
+    the nearest of the database scans that many indices around it (0: off; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -104,6 +106,8 @@ class EvalConfig:
     select_context_extra: int = RecognizerConfig.select_context_extra
     select_context_weight: float = RecognizerConfig.select_context_weight
     pose_yaws: tuple[float, ...] = RecognizerConfig.pose_yaws
+    nearest_scans: int = RecognizerConfig.nearest_scans
+    nearest_beyond: float = RecognizerConfig.nearest_beyond
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -473,6 +477,8 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         select_context_extra=config.select_context_extra,
         select_context_weight=config.select_context_weight,
         pose_yaws=config.pose_yaws,
+        nearest_scans=config.nearest_scans,
+        nearest_beyond=config.nearest_beyond,
     )
 
 

@@ -25,7 +25,7 @@ from c2f_jax import alignment, metrics
 from c2f_jax.baselines import scan_context
 from c2f_jax.device_store import GrowingStore
 from c2f_jax.query_result import LoopClosure, QueryResult
-from c2f_jax.recognizer_config import ALIGN_YAWS, MODES, RecognizerConfig
+from c2f_jax.recognizer_config import ALIGN_YAWS, MODES, NEAREST_MARGIN, RecognizerConfig
 from c2f_jax.search_kernels import search_kernels
 from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
@@ -288,7 +288,42 @@ class PlaceRecognizer:
         headings = result.headings.copy()
         headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
         translation = alignment.shift_metres(np.asarray(shift + fraction)[0], voxel, size)
-        return dataclasses.replace(result, headings=headings, translation=translation)
+        result = dataclasses.replace(result, headings=headings, translation=translation)
+        if self.config.nearest_scans and np.hypot(*translation) > self.config.nearest_beyond:
+            result = self._nearest_scan(bevs, yaws, result, timings)
+        return result
+
+    def _nearest_scan(self, bevs, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
+        """``result`` with, as its match, the database scan within ``nearest_scans`` indices of
+        it whose translation (aligned with the query's pose views ``bevs``, turned by ``yaws``)
+        is shortest, if shorter than the match's by ``NEAREST_MARGIN`` m; the match's score and
+        the rest of the ranking follow it."""
+        match, reach = result.match, self.config.nearest_scans
+        rows = np.arange(match - reach, match + reach + 1)
+        rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
+        structures = self._store.data["structure"]
+        best, shift, _, fraction = _timed(
+            timings, "pose", self._pose_at, bevs, structures, jnp.asarray(rows, np.int32)
+        )
+        moved = alignment.shift_metres(np.asarray(shift + fraction), self.model_config.voxel,
+                                       structures.shape[-2])  # fmt: skip
+        lengths = np.hypot(moved[:, 0], moved[:, 1])
+        nearest = int(np.argmin(lengths))
+        if not lengths[nearest] < np.hypot(*result.translation) - NEAREST_MARGIN:
+            return result
+        scan = int(rows[nearest])
+        keep = result.ranking != scan
+        return dataclasses.replace(
+            result,
+            ranking=np.concatenate([[scan], result.ranking[keep]])[: len(result.ranking)],
+            ranking_scores=np.concatenate([result.ranking_scores[:1], result.ranking_scores[keep]])[
+                : len(result.ranking)
+            ],
+            headings=np.concatenate(
+                [[metrics.wrap_degrees(yaws[int(best[nearest])])], result.headings[keep]]
+            )[: len(result.ranking)],
+            translation=moved[nearest],
+        )
 
     def _embed_query(self, scan, timings):
         """``(feat [h, w, C], keys, query_views [V, h, w, C], probed)``: the scan's own BEV

@@ -13,6 +13,7 @@ MODES = ("ad", "cf", "exhaustive")
 
 ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 headings between views
 POSE_YAWS = tuple(float(a) for a in np.arange(-9.0, 9.01, 1.5))  # 13 turns about the heading
+NEAREST_MARGIN = 0.3  # metres a neighbour of the match must be nearer to replace it
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,13 @@ class RecognizerConfig:
     (:attr:`QueryResult.translation`). Off, the translation is that best structure view's and the
     heading stays the verified view's, refined by Scan Context. Costs one voxelization per angle
     and their FFTs, once per query; the ranking is unchanged.
+    ``nearest_scans`` (with ``pose_yaws``; default 0: off) and ``nearest_beyond`` (metres,
+    default 7.5): when the match's translation is longer than ``nearest_beyond``, the database
+    scans up to ``nearest_scans`` indices before and after it (the same drive past the same
+    place) are aligned with the query's pose views too, and the one whose translation is
+    shortest, by at least ``NEAREST_MARGIN`` metres, becomes the match (its place's score
+    kept): the scan of the matched place nearest the query. Costs, for those queries only, the
+    FFTs of ``2 nearest_scans`` more structure images against the pose views.
     """
 
     mode: str = "cf"
@@ -138,6 +146,8 @@ class RecognizerConfig:
     select_context_extra: int = 10
     select_context_weight: float = 2.0
     pose_yaws: tuple[float, ...] = POSE_YAWS
+    nearest_scans: int = 0
+    nearest_beyond: float = 7.5
 
     def __post_init__(self):
         for name, unit in (
@@ -190,6 +200,17 @@ class RecognizerConfig:
             raise ValueError(
                 f"verify_views must be >= 0 and needs mode 'cf', got {self.verify_views} "
                 f"in mode {self.mode!r}"
+            )
+        if self.nearest_scans < 0 or not self.nearest_beyond >= 0:
+            raise ValueError(
+                f"nearest_scans and nearest_beyond must be >= 0, got {self.nearest_scans}, "
+                f"{self.nearest_beyond}"
+            )
+        if self.nearest_scans and not (self.aligns and self.pose_yaws):
+            raise ValueError(
+                f"nearest_scans={self.nearest_scans} needs the pose search: mode 'cf', "
+                f"tie_margin > 0 and pose_yaws (got {self.mode!r}, {self.tie_margin}, "
+                f"{self.pose_yaws})"
             )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")

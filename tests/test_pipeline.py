@@ -13,6 +13,7 @@ from c2f_jax.descriptor import quarter_turns
 from c2f_jax.model import Network
 from c2f_jax.pipeline import GrowingStore, PlaceRecognizer
 from c2f_jax.pipeline import RecognizerConfig as _RecognizerConfig
+from c2f_jax.training.synthetic import SyntheticSequence
 from c2f_jax.voxelize import voxelize_scan
 
 EXCLUDE = 10
@@ -775,3 +776,33 @@ def test_the_closure_pose_is_the_querys_sensor_in_the_matchs_frame(heading, x, y
     ad.add(cloud)
     closure = ad.query(query).closure
     assert np.isnan(closure.translation).all() and np.isnan(closure.heading)  # no structure
+
+
+def test_nearest_scans_moves_a_far_match_to_the_nearest_scan_of_its_place():
+    """A drive along a road (scans 2 m apart) and a query 8-12 m past its last database scan:
+    with ``nearest_scans`` the match is the database scan nearest the query, its translation
+    that scan's; the untrained network alone picks a farther one for at least one query."""
+    seq = SyntheticSequence(num_scans=40, seed=1, spacing=2.0, density=600)
+    net, params = tiny_network()
+    base = _RecognizerConfig(mode="cf", k=4, exclude=0, threshold=-1.0)
+    farther = 0
+    for query in (16, 20):
+        database = list(range(query - 12, query - 3))
+        nearest = database[-1]  # 8 m behind the query (6-7 m for 20, on the way back)
+        for reach in (0, 5):
+            rec = PlaceRecognizer(net, params, dataclasses.replace(base, nearest_scans=reach))
+            for i in database:
+                rec.add(np.asarray(seq[i].points)[:, :3])
+            result = rec.query(np.asarray(seq[query].points)[:, :3])
+            match = database[result.match]
+            if not reach:
+                farther += match != nearest
+                continue
+            assert match == nearest
+            true = metrics.relative_translation(seq.poses, [query], [match])[0]
+            np.testing.assert_allclose(result.translation, true, atol=1.0)
+            ranked = result.ranking[result.ranking >= 0]
+            assert ranked[0] == result.match and len(set(ranked)) == len(ranked)
+    assert farther >= 1
+    with pytest.raises(ValueError, match="nearest_scans=5 needs the pose search"):
+        RecognizerConfig(nearest_scans=5, pose_yaws=())

@@ -37,6 +37,8 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         select_context_extra=0,
         select_context_weight=2.0,
         pose_yaws=(),
+        nearest_scans=0,
+        nearest_beyond=7.5,
         render_workers=1,
         out=tmp_path,
     )
@@ -83,6 +85,7 @@ def test_finished_sequence_is_reused(tmp_path, monkeypatch):
         {"tie_peak_weight": 5.0},
         {"select_oblique": True},
         {"pose_yaws": (-3.0, 0.0, 3.0)},
+        {"nearest_scans": 5},
     ],
 )
 def test_changed_settings_are_evaluated_again(tmp_path, monkeypatch, change):
