@@ -25,7 +25,13 @@ from c2f_jax import alignment, metrics
 from c2f_jax.baselines import scan_context
 from c2f_jax.device_store import GrowingStore
 from c2f_jax.query_result import LoopClosure, QueryResult
-from c2f_jax.recognizer_config import ALIGN_YAWS, MODES, NEAREST_MARGIN, RecognizerConfig
+from c2f_jax.recognizer_config import (
+    ALIGN_YAWS,
+    MODES,
+    NEAREST_MARGIN,
+    NEAREST_PEAK,
+    RecognizerConfig,
+)
 from c2f_jax.search_kernels import search_kernels
 from c2f_jax.voxelize import voxelize_scan, voxelize_scan_shifted
 
@@ -296,18 +302,21 @@ class PlaceRecognizer:
     def _nearest_scan(self, bevs, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
         """``result`` with, as its match, the database scan within ``nearest_scans`` indices of
         it whose translation (aligned with the query's pose views ``bevs``, turned by ``yaws``)
-        is shortest, if shorter than the match's by ``NEAREST_MARGIN`` m; the match's score and
-        the rest of the ranking follow it."""
+        is shortest among those peaking at least ``NEAREST_PEAK`` times as high as the match,
+        if shorter than the match's by ``NEAREST_MARGIN`` m; the match's score and the rest of
+        the ranking follow it."""
         match, reach = result.match, self.config.nearest_scans
         rows = np.arange(match - reach, match + reach + 1)
         rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
         structures = self._store.data["structure"]
-        best, shift, _, fraction = _timed(
+        best, shift, peak, fraction = _timed(
             timings, "pose", self._pose_at, bevs, structures, jnp.asarray(rows, np.int32)
         )
         moved = alignment.shift_metres(np.asarray(shift + fraction), self.model_config.voxel,
                                        structures.shape[-2])  # fmt: skip
         lengths = np.hypot(moved[:, 0], moved[:, 1])
+        peak = np.asarray(peak)
+        lengths[peak < NEAREST_PEAK * peak[reach]] = np.inf  # row ``reach``: the match itself
         nearest = int(np.argmin(lengths))
         if not lengths[nearest] < np.hypot(*result.translation) - NEAREST_MARGIN:
             return result

@@ -14,6 +14,7 @@ MODES = ("ad", "cf", "exhaustive")
 ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 headings between views
 POSE_YAWS = tuple(float(a) for a in np.arange(-9.0, 9.01, 1.5))  # 13 turns about the heading
 NEAREST_MARGIN = 0.3  # metres a neighbour of the match must be nearer to replace it
+NEAREST_PEAK = 0.5  # and the fraction of the match's correlation peak its own must reach
 
 
 @dataclass(frozen=True)
@@ -113,10 +114,11 @@ class RecognizerConfig:
     ``nearest_scans`` (with ``pose_yaws``; default 0: off) and ``nearest_beyond`` (metres,
     default 7.5): when the match's translation is longer than ``nearest_beyond``, the database
     scans up to ``nearest_scans`` indices before and after it (the same drive past the same
-    place) are aligned with the query's pose views too, and the one whose translation is
-    shortest, by at least ``NEAREST_MARGIN`` metres, becomes the match (its place's score
-    kept): the scan of the matched place nearest the query. Costs, for those queries only, the
-    FFTs of ``2 nearest_scans`` more structure images against the pose views.
+    place) are aligned with the query's pose views too, and of those whose correlation peaks at
+    least ``NEAREST_PEAK`` times as high as the match's, the one whose translation is shortest,
+    by at least ``NEAREST_MARGIN`` metres, becomes the match (its place's score kept): the scan
+    of the matched place nearest the query. Costs, for those queries only, the FFTs of
+    ``2 nearest_scans`` more structure images against the pose views.
     """
 
     mode: str = "cf"
