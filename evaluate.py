@@ -168,7 +168,7 @@ flags.DEFINE_integer(
     None,
     "cf with --pose_yaws: a match whose translation is longer than --nearest_beyond metres is "
     "replaced by the nearest (by its translation) of the database scans this many indices "
-    "before and after it; 0: off. Default: RecognizerConfig's (0).",
+    "before and after it; 0: off. Default: RecognizerConfig's (5).",
 )
 flags.DEFINE_float(
     "nearest_beyond", None, "Metres for --nearest_scans. Default: RecognizerConfig's (7.5)."

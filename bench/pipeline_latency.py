@@ -56,7 +56,7 @@ def main(argv):
     steady = medians[1:] if len(medians) > 2 else medians  # window 0 holds the first compiles
     print(f"last/first steady window median ratio: {steady[-1] / steady[0]:.2f}")
     print(
-        f"compiled shapes: select {rec._select._cache_size()}, verify {rec._verify_at._cache_size()}"
+        f"compiled shapes: select {rec._kernels.select._cache_size()}, verify {rec._kernels.verify_at._cache_size()}"
     )
 
 

@@ -84,15 +84,7 @@ class PlaceRecognizer:
         self.params = params
         self.config = config
         self.model_config = network.config
-        kernels = search_kernels(network)
-        self._select, self._verify_at, self._prepare = (
-            kernels.select,
-            kernels.verify_at,
-            kernels.prepare,
-        )
-        self._verify_pairs_at = kernels.verify_pairs_at
-        self._structure, self._structure_views = kernels.structure, kernels.structure_views
-        self._align_at, self._pose_at = kernels.align_at, kernels.pose_at
+        self._kernels = search_kernels(network)
         self._store = GrowingStore(max(config.initial_capacity, config.depth))
         pooled = self.model_config.descriptor.turns
         if pooled > 1 and config.describe_turns > 1:
@@ -209,7 +201,7 @@ class PlaceRecognizer:
         views, desc = self._embed_bev(bev, timings, turns)
         keys = {"desc": desc}
         if structure and self.config.aligns:
-            keys["structure"] = _timed(timings, "align", self._structure, bev[None])[0]
+            keys["structure"] = _timed(timings, "align", self._kernels.structure, bev[None])[0]
         if self.config.union_turns > 1:
             union = _timed(timings, "describe", self._describe_union, self.params, views[None])
             keys["union"] = union[0]
@@ -290,7 +282,9 @@ class PlaceRecognizer:
         source = str(getattr(scan, "source", "scan"))
         bevs = _timed(timings, "pose", voxelize_scan_shifted, points, moves, voxel, source)
         idx = jnp.asarray([result.match], np.int32)
-        best, shift, _, fraction = _timed(timings, "pose", self._pose_at, bevs, structures, idx)
+        best, shift, _, fraction = _timed(
+            timings, "pose", self._kernels.pose_at, bevs, structures, idx
+        )
         headings = result.headings.copy()
         headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
         translation = alignment.shift_metres(np.asarray(shift + fraction)[0], voxel, size)
@@ -310,7 +304,7 @@ class PlaceRecognizer:
         rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
         structures = self._store.data["structure"]
         best, shift, peak, fraction = _timed(
-            timings, "pose", self._pose_at, bevs, structures, jnp.asarray(rows, np.int32)
+            timings, "pose", self._kernels.pose_at, bevs, structures, jnp.asarray(rows, np.int32)
         )
         moved = alignment.shift_metres(np.asarray(shift + fraction), self.model_config.voxel,
                                        structures.shape[-2])  # fmt: skip
@@ -347,7 +341,9 @@ class PlaceRecognizer:
         turned_from = self._turned_from
         if self.config.aligns:
             structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # oblique, align_yaws
-            keys["structure"], spectra = _timed(timings, "align", self._structure_views, structure)
+            keys["structure"], spectra = _timed(
+                timings, "align", self._kernels.structure_views, structure
+            )
         extra = self._encode_shifted(bevs[1 : turned_from + len(self.config.oblique)], timings)
         probed = self._with_probe(views, extra[self._probe_rows], keys, timings)
         if spectra is not None:
@@ -377,7 +373,9 @@ class PlaceRecognizer:
         return {**keys, "probe": probe, "penalty": self._penalty}
 
     def _insert(self, feat, keys, timings) -> int:
-        entry = _timed(timings, "prepare", self._prepare, self.params, feat, self.config.storage)
+        entry = _timed(
+            timings, "prepare", self._kernels.prepare, self.params, feat, self.config.storage
+        )
         return self._store.append({**keys, "entry": entry})
 
     def _search(self, feat, keys, index: int, num_database: int, timings) -> QueryResult:
@@ -393,7 +391,7 @@ class PlaceRecognizer:
         idx, dist = _timed(
             timings,
             "select",
-            self._select,
+            self._kernels.select,
             keys["probe"],
             db["desc"],
             num_database,
@@ -415,7 +413,13 @@ class PlaceRecognizer:
             pool = idx[at]
             if "union" in keys:
                 extra = _timed(
-                    timings, "select", self._select, keys["union"], db["union"], num_database, cfg.k
+                    timings,
+                    "select",
+                    self._kernels.select,
+                    keys["union"],
+                    db["union"],
+                    num_database,
+                    cfg.k,
                 )[0]
                 extra = np.asarray(extra)
                 extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
@@ -496,7 +500,7 @@ class PlaceRecognizer:
         idx = np.zeros(max(2, 1 << (len(rows) - 1).bit_length()), np.int32)
         idx[: len(rows)] = rows
         structures = self._store.data["structure"]
-        out = _timed(timings, stage, self._align_at, spectra, structures, jnp.asarray(idx))
+        out = _timed(timings, stage, self._kernels.align_at, spectra, structures, jnp.asarray(idx))
         return tuple(np.asarray(part)[: len(rows)] for part in out)
 
     def _context_curves(self, context, pool: np.ndarray, timings):
@@ -542,7 +546,7 @@ class PlaceRecognizer:
         taus = _timed(
             timings,
             "verify",
-            self._verify_pairs_at,
+            self._kernels.verify_pairs_at,
             self.params,
             feat,
             self._store.data["entry"],
@@ -564,7 +568,7 @@ class PlaceRecognizer:
             _timed(
                 timings,
                 "verify",
-                self._verify_at,
+                self._kernels.verify_at,
                 self.params,
                 feat,
                 entries,

@@ -111,8 +111,10 @@ class RecognizerConfig:
     (:attr:`QueryResult.translation`). Off, the translation is that best structure view's and the
     heading stays the verified view's, refined by Scan Context. Costs one voxelization per angle
     and their FFTs, once per query; the ranking is unchanged.
-    ``nearest_scans`` (with ``pose_yaws``; default 0: off) and ``nearest_beyond`` (metres,
-    default 7.5): when the match's translation is longer than ``nearest_beyond``, the database
+    ``nearest_scans`` (only with the pose search above; default 5 since the thirty-sixth
+    session; 0: off)
+    and ``nearest_beyond`` (metres, default 7.5): when the match's translation is longer than
+    ``nearest_beyond``, the database
     scans up to ``nearest_scans`` indices before and after it (the same drive past the same
     place) are aligned with the query's pose views too, and of those whose correlation peaks at
     least ``NEAREST_PEAK`` times as high as the match's, the one whose translation is shortest,
@@ -148,7 +150,7 @@ class RecognizerConfig:
     select_context_extra: int = 10
     select_context_weight: float = 2.0
     pose_yaws: tuple[float, ...] = POSE_YAWS
-    nearest_scans: int = 0
+    nearest_scans: int = 5
     nearest_beyond: float = 7.5
 
     def __post_init__(self):
@@ -207,12 +209,6 @@ class RecognizerConfig:
             raise ValueError(
                 f"nearest_scans and nearest_beyond must be >= 0, got {self.nearest_scans}, "
                 f"{self.nearest_beyond}"
-            )
-        if self.nearest_scans and not (self.aligns and self.pose_yaws):
-            raise ValueError(
-                f"nearest_scans={self.nearest_scans} needs the pose search: mode 'cf', "
-                f"tie_margin > 0 and pose_yaws (got {self.mode!r}, {self.tie_margin}, "
-                f"{self.pose_yaws})"
             )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")

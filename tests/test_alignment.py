@@ -132,6 +132,7 @@ def test_the_recognizer_picks_the_aligned_tie(weight):
     base = RecognizerConfig(
         mode="cf", k=6, num_ranked=6, exclude=10, shifts=(), verify_shifts=(), oblique=(),
         tie_margin=0.0, align_yaws=(), context_weight=0.0, select_context_extra=0,
+        nearest_scans=0,  # the tie-break's own choice
     )  # fmt: skip
     tied = dataclasses.replace(base, tie_margin=1.0, tie_radius=3.0, tie_peak_weight=weight)
     results = {}

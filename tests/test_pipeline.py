@@ -130,16 +130,16 @@ def test_capacity_grows_geometrically_without_recompiling_each_insert():
     rec = PlaceRecognizer(
         net, params, RecognizerConfig(mode="cf", k=2, num_ranked=3, exclude=2, initial_capacity=4)
     )
-    select_before = rec._select._cache_size()
-    verify_before = rec._verify_at._cache_size()
+    select_before = rec._kernels.select._cache_size()
+    verify_before = rec._kernels.verify_at._cache_size()
     capacities = []
     for scan in toy()[1][:17]:
         rec.process(scan)
         capacities.append(rec.capacity)
     assert sorted(set(capacities)) == [4, 8, 16, 32]
     assert len(rec) == 17
-    assert rec._select._cache_size() - select_before <= 4  # one per capacity bucket
-    assert rec._verify_at._cache_size() - verify_before <= 4
+    assert rec._kernels.select._cache_size() - select_before <= 4  # one per capacity bucket
+    assert rec._kernels.verify_at._cache_size() - verify_before <= 4
 
 
 def test_query_does_not_insert_and_add_does():
@@ -804,5 +804,3 @@ def test_nearest_scans_moves_a_far_match_to_the_nearest_scan_of_its_place():
             ranked = result.ranking[result.ranking >= 0]
             assert ranked[0] == result.match and len(set(ranked)) == len(ranked)
     assert farther >= 1
-    with pytest.raises(ValueError, match="nearest_scans=5 needs the pose search"):
-        RecognizerConfig(nearest_scans=5, pose_yaws=())
