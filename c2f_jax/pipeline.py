@@ -306,8 +306,8 @@ class PlaceRecognizer:
         best, shift, peak, fraction = _timed(
             timings, "pose", self._kernels.pose_at, bevs, structures, jnp.asarray(rows, np.int32)
         )
-        moved = alignment.shift_metres(np.asarray(shift + fraction), self.model_config.voxel,
-                                       structures.shape[-2])  # fmt: skip
+        voxel, size = self.model_config.voxel, structures.shape[-2]
+        moved = alignment.shift_metres(np.asarray(shift + fraction), voxel, size)
         lengths = np.hypot(moved[:, 0], moved[:, 1])
         peak = np.asarray(peak)
         lengths[peak < NEAREST_PEAK * peak[reach]] = np.inf  # row ``reach``: the match itself
@@ -316,15 +316,15 @@ class PlaceRecognizer:
             return result
         scan = int(rows[nearest])
         keep = result.ranking != scan
+
+        def first(value, values: np.ndarray) -> np.ndarray:
+            return np.concatenate([[value], values[keep]])[: len(keep)]
+
         return dataclasses.replace(
             result,
-            ranking=np.concatenate([[scan], result.ranking[keep]])[: len(result.ranking)],
-            ranking_scores=np.concatenate([result.ranking_scores[:1], result.ranking_scores[keep]])[
-                : len(result.ranking)
-            ],
-            headings=np.concatenate(
-                [[metrics.wrap_degrees(yaws[int(best[nearest])])], result.headings[keep]]
-            )[: len(result.ranking)],
+            ranking=first(scan, result.ranking),
+            ranking_scores=first(result.ranking_scores[0], result.ranking_scores),
+            headings=first(metrics.wrap_degrees(yaws[int(best[nearest])]), result.headings),
             translation=moved[nearest],
         )
 
