@@ -112,15 +112,14 @@ class RecognizerConfig:
     heading stays the verified view's, refined by Scan Context. Costs one voxelization per angle
     and their FFTs, once per query; the ranking is unchanged.
     ``nearest_scans`` (only with the pose search above; default 5 since the thirty-sixth
-    session; 0: off)
-    and ``nearest_beyond`` (metres, default 7.5): when the match's translation is longer than
-    ``nearest_beyond``, the database
-    scans up to ``nearest_scans`` indices before and after it (the same drive past the same
-    place) are aligned with the query's pose views too, and of those whose correlation peaks at
-    least ``NEAREST_PEAK`` times as high as the match's, the one whose translation is shortest,
-    by at least ``NEAREST_MARGIN`` metres, becomes the match (its place's score kept): the scan
-    of the matched place nearest the query. Costs, for those queries only, the FFTs of
-    ``2 nearest_scans`` more structure images against the pose views.
+    session; 0: off) and ``nearest_beyond`` (metres, default 7.5): when the match's translation
+    is longer than ``nearest_beyond``, the database scans up to ``nearest_scans`` indices
+    before and after it (the same drive past the same place) are aligned with the query's pose
+    views too, and of those whose correlation peaks at least ``NEAREST_PEAK`` times as high as
+    the match's, the one whose translation is shortest, by at least ``NEAREST_MARGIN`` metres,
+    becomes the match (its place's score kept): the scan of the matched place nearest the
+    query. Costs, for those queries only, the FFTs of ``2 nearest_scans`` more structure images
+    against the pose views.
     """
 
     mode: str = "cf"
