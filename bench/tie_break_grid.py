@@ -23,7 +23,10 @@ the views it drops). In a run made with ``--verify-shifts=8`` view 6 is that vie
 
 Prints, per margin and weight, the queries ranked right (summed over the runs) and the mean
 Recall@1 (%). A run whose selection was re-ranked with Scan Context (``select_context_extra``)
-is read at the candidates it verified.
+is read at the candidates it verified. The tool ranks the verified candidates only: a run's
+choice is the first of them in its ranking, so for a run with ``nearest_scans`` the
+candidate before the nearest scan of its place replaced it, and its counts are without that
+step.
 """
 
 from __future__ import annotations
@@ -150,7 +153,10 @@ def run_arrays(
         distances = context_distances(sequence, queries, cands)
     else:
         distances = np.zeros_like(taus)
-    stored = np.argmax(cands == ranking[keep][:, :1], axis=1)
+    ranked = ranking[keep]
+    member = ranked[:, :, None] == cands[:, None, :]  # [Q, R, K]
+    first = np.argmax(member.any(axis=2), axis=1)  # before the nearest scan of its place
+    stored = np.argmax(member[np.arange(len(ranked)), first], axis=1)
     own = (*(saved.get("oblique") or ()), *(saved.get("align_yaws") or ()))
     yaws = own if yaws is None else tuple(yaws)
     offsets, peaks = candidate_alignment(sequence, queries, cands, yaws, voxel)

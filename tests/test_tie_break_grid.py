@@ -33,6 +33,7 @@ def toy_run(tmp_path_factory, request):
         tie_peak_weight=5.0,
         context_weight=request.param,
         select_context_extra=0,  # the tool reads the first k candidates
+        nearest_scans=0,  # and re-ranks the verified candidates only
         plots=False,
         scan_context=False,
     )
