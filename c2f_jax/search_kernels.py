@@ -1,5 +1,5 @@
 """The recognizer's jitted kernels over its device database: select, verify, prepare, structure
-images and their alignment."""
+images, their alignment and the relative pose search."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from c2f_jax.retrieval import select_candidates
 
 
 class SearchKernels(NamedTuple):
+    """The jitted functions of :func:`search_kernels`, each documented where it is defined."""
+
     select: Callable
     verify_at: Callable
     verify_pairs_at: Callable
