@@ -30,7 +30,9 @@ class QueryResult:
     descriptor distances, ``taus`` ``[R]`` their overlap scores (``nan`` where not verified).
     ``ranking`` / ``ranking_scores`` ``[R]``: this mode's final order (score: tau, minus the
     weighted Scan Context distance with ``context_weight``, or ``1 - d / 2`` in ``ad``).
-    ``match`` / ``score`` are its first entry. ``context_distances`` ``[R]``: the Scan Context
+    ``match`` / ``score`` are its first entry (with ``nearest_scans``, possibly a database scan
+    near the verified match, which then comes second; both with the match's score).
+    ``context_distances`` ``[R]``: the Scan Context
     distance of each candidate (``nan`` where not verified; ``None`` without ``context_weight``)
     and ``context_shifts`` ``[R]`` its best column shift (sectors). ``view_taus`` ``[R, T]``
     (``cf``, ``exhaustive``): the tau of each verified query view (``taus`` is their maximum
