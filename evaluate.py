@@ -187,17 +187,12 @@ def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)  # keep jax's backend probing off the terminal
     from c2f_jax.evaluation import EvalConfig, evaluate
+    from c2f_jax.recognizer_config import NUMBER_LISTS
     from c2f_jax.report import summary_table
 
     fields = (f.name for f in dataclasses.fields(EvalConfig))
     given = {name: getattr(_F, name) for name in fields if name in _F}
-    for name, unit in (
-        ("shifts", "metres"),
-        ("verify_shifts", "metres"),
-        ("oblique", "degrees"),
-        ("align_yaws", "degrees"),
-        ("pose_yaws", "degrees"),
-    ):
+    for name, unit in NUMBER_LISTS:
         if given.get(name) is not None:
             try:
                 given[name] = tuple(float(s) for s in given[name])

@@ -15,6 +15,14 @@ ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 heading
 POSE_YAWS = tuple(float(a) for a in np.arange(-9.0, 9.01, 1.5))  # 13 turns about the heading
 NEAREST_MARGIN = 0.3  # metres a neighbour of the match must be nearer to replace it
 NEAREST_PEAK = 0.5  # and the fraction of the match's correlation peak its own must reach
+# the fields that hold lists of numbers, with their unit (for messages and command lines)
+NUMBER_LISTS = (
+    ("shifts", "metres"),
+    ("verify_shifts", "metres"),
+    ("oblique", "degrees"),
+    ("align_yaws", "degrees"),
+    ("pose_yaws", "degrees"),
+)
 
 
 @dataclass(frozen=True)
@@ -153,13 +161,7 @@ class RecognizerConfig:
     nearest_beyond: float = 7.5
 
     def __post_init__(self):
-        for name, unit in (
-            ("shifts", "metres"),
-            ("verify_shifts", "metres"),
-            ("oblique", "degrees"),
-            ("align_yaws", "degrees"),
-            ("pose_yaws", "degrees"),
-        ):
+        for name, unit in NUMBER_LISTS:
             given = getattr(self, name)
             values = tuple(float(v) for v in np.atleast_1d(np.asarray(given, np.float64)))
             if not all(np.isfinite(values)):
