@@ -41,7 +41,6 @@ import numpy as np
 
 from c2f_jax import alignment, metrics
 from c2f_jax.config import VoxelConfig
-from c2f_jax.voxelize import voxelize_scan_shifted
 
 MARGINS = (0.05, 0.1, 0.15)
 WEIGHTS = (0.0, 2.0, 5.0, 10.0)
@@ -51,7 +50,7 @@ def query_spectra(points: np.ndarray, yaws, voxel: VoxelConfig) -> jax.Array:
     """``[4 + Y, 2S, S + 1]``: the spectra of a scan's structure image under its four quarter
     turns and voxelized turned by each of ``yaws`` (degrees), as the recognizer builds them."""
     moves = np.array([(0.0, 0.0, np.radians(a)) for a in (0.0, *yaws)], np.float32)
-    images = alignment.structure_image(voxelize_scan_shifted(points, moves, voxel), voxel)
+    images = alignment.scan_structure_images(points, moves, voxel)
     return alignment.view_spectra(alignment.query_views(images))
 
 
@@ -62,8 +61,8 @@ def candidate_alignment(sequence, queries, cands, yaws, voxel: VoxelConfig):
 
     def structure(i: int) -> jax.Array:
         if i not in packed:
-            bev = voxelize_scan_shifted(sequence[i].points, np.zeros((1, 3), np.float32), voxel)
-            packed[i] = alignment.pack(alignment.structure_image(bev, voxel))[0]
+            image = alignment.scan_structure_images(sequence[i].points, np.zeros((1, 3)), voxel)
+            packed[i] = alignment.pack(image)[0]
         return packed[i]
 
     offsets, peaks = np.full(cands.shape, np.inf), np.full(cands.shape, np.nan)

@@ -17,11 +17,15 @@ FFT per view and, per near-tied candidate, one FFT and one inverse FFT per view.
 
 from __future__ import annotations
 
+import functools
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from c2f_jax.config import VoxelConfig
+from c2f_jax.voxelize import cell_indices, moved_points, pad_points, sensor_moves, xyz_of
 
 STRUCTURE_SIZE = 128
 MIN_HEIGHT = -1.0  # metres above the sensor's z origin: walls, poles, cars, not the ground disk
@@ -37,11 +41,68 @@ def structure_image(
     size = min(size, x)
     if x % size or y % size:
         raise ValueError(f"a {x} x {y} BEV grid does not pool to {size} x {size} structure cells")
-    first = max(int(np.ceil((min_height - voxel.z_range[0]) / voxel.cell_size[2])), 0)
-    image = jnp.any(bev[..., first:] > 0, axis=-1)
+    image = jnp.any(bev[..., _first_layer(voxel, min_height) :] > 0, axis=-1)
     lead = image.shape[:-2]
     image = image.reshape(*lead, size, x // size, size, y // size)
     return jnp.any(image, axis=(-3, -1))
+
+
+def _first_layer(voxel: VoxelConfig, min_height: float) -> int:
+    """The lowest BEV layer :func:`structure_image` keeps."""
+    return max(int(np.ceil((min_height - voxel.z_range[0]) / voxel.cell_size[2])), 0)
+
+
+@functools.partial(jax.jit, static_argnames=("voxel", "min_height", "size"))
+def structure_images_shifted(
+    points: jax.Array,
+    mask: jax.Array,
+    offsets: jax.Array,
+    voxel: VoxelConfig,
+    min_height: float = MIN_HEIGHT,
+    size: int = STRUCTURE_SIZE,
+) -> jax.Array:
+    """``[S, s, s]`` bool: :func:`structure_image` of
+    :func:`~c2f_jax.voxelize.voxelize_shifted` ``(points [N, 3], mask [N], offsets [S, 2 or
+    3], voxel)``, the same cells, scattered straight into the image without the BEVs."""
+    nx, ny, nz = voxel.shape
+    size = min(size, nx)
+    first = _first_layer(voxel, min_height)
+    points = points.astype(jnp.float32)
+
+    def view(move):
+        flat, inside = cell_indices(moved_points(points, move), voxel)
+        column = flat // nz
+        i, j = column // ny // (nx // size), column % ny // (ny // size)
+        keep = mask & inside & (flat % nz >= first) & jnp.all(jnp.isfinite(points), axis=-1)
+        target = jnp.where(keep, i * size + j, size * size)
+        image = jnp.zeros((size * size,), bool).at[target].set(True, mode="drop")
+        return image.reshape(size, size)
+
+    return jax.vmap(view)(sensor_moves(offsets))
+
+
+def scan_structure_images(
+    points: np.ndarray,
+    offsets: np.ndarray,
+    voxel: VoxelConfig,
+    source: str = "scan",
+    min_height: float = MIN_HEIGHT,
+) -> jax.Array:
+    """Host convenience: :func:`structure_images_shifted` of one scan ``[N, >=3]``. Only the
+    points high enough for the image are padded and moved (a fifth of a street scan's)."""
+    xyz = xyz_of(points, source)
+    low = voxel.z_range[0] + _first_layer(voxel, min_height) * voxel.cell_size[2]
+    high = xyz[xyz[:, 2] >= low - 0.01]  # a margin: the kernel makes the exact cut
+    with warnings.catch_warnings():  # the scan's own voxelization warns of what pad_points finds
+        warnings.simplefilter("ignore")
+        padded = pad_points(high, source=source)
+    return structure_images_shifted(
+        jnp.asarray(padded.points),
+        jnp.asarray(padded.mask),
+        jnp.asarray(offsets),
+        voxel,
+        min_height,
+    )
 
 
 def pack(image: jax.Array) -> jax.Array:

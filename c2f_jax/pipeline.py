@@ -57,6 +57,14 @@ def descriptor_similarity(distance):
     return 1.0 - distance / 2.0
 
 
+def _turns_by(degrees) -> np.ndarray:
+    """``[M, 3]`` sensor moves that turn it by ``degrees`` ``[M]`` (counter-clockwise): a turn
+    by ``a`` shows the scan's points turned by ``-a``."""
+    moves = np.zeros((len(degrees), 3), np.float32)
+    moves[:, 2] = np.radians(np.asarray(degrees, np.float64))
+    return moves
+
+
 def _timed(timings: dict[str, float], stage: str, fn, *args):
     start = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
@@ -113,12 +121,13 @@ class PlaceRecognizer:
         self._describe = functools.partial(network.describe_turned, turns=config.describe_turns)
         self._describe_union = functools.partial(network.describe_turned, turns=config.union_turns)
         # view 0 unmoved, the shifted sensor positions (selected, then verified only), the
-        # oblique turns (, the tie-break's turns): one voxelize call
+        # oblique turns: one voxelize call; the tie-break's turns: structure images alone
         shifted = (*config.shifts, *config.verify_shifts)
         moves = [(0.0, 0.0, 0.0)] + [(s, 0.0, 0.0) for s in shifted]
-        align_yaws = config.align_yaws if config.aligns else ()
-        moves += [(0.0, 0.0, np.radians(a)) for a in (*config.oblique, *align_yaws)]
+        moves += [(0.0, 0.0, np.radians(a)) for a in config.oblique]
         self._offsets = np.array(moves, np.float32)
+        align_yaws = config.align_yaws if config.aligns else ()
+        self._align_moves = _turns_by(align_yaws)
         self._turned_from = 1 + len(shifted)  # the first turned view among the voxelized ones
         penalty = np.zeros(config.select_turns + len(config.shifts), np.float32)
         penalty[1 : config.select_turns] = config.turn_penalty
@@ -174,9 +183,9 @@ class PlaceRecognizer:
         return self._embed_bev(self._voxelize(scan, timings)[0], timings, turns)
 
     def _voxelize(self, scan, timings: dict[str, float], shifted: bool = False):
-        """``[1 + S + O (+ A), X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
-        ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts`` and turned
-        by each of ``config.oblique`` (and, when aligning, of ``config.align_yaws``)."""
+        """``[1 + S + O, X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
+        ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts`` and
+        ``config.verify_shifts`` and turned by each of ``config.oblique``."""
         points = getattr(scan, "points", scan)
         source = str(getattr(scan, "source", "scan"))
         voxel = self.model_config.voxel
@@ -276,26 +285,30 @@ class PlaceRecognizer:
         centres = [self._structure_headings[view[0]], float(result.headings[0])]
         centres = [c for c in centres if np.isfinite(c)]
         yaws = (np.asarray(centres)[:, None] + np.asarray(self.config.pose_yaws)).ravel()
-        moves = np.zeros((len(yaws), 3), np.float32)
-        moves[:, 2] = np.radians(-yaws)  # a move by -h shows the query's points turned by h
-        points = getattr(scan, "points", scan)
-        source = str(getattr(scan, "source", "scan"))
-        bevs = _timed(timings, "pose", voxelize_scan_shifted, points, moves, voxel, source)
+        images = self._structure_images(scan, _turns_by(-yaws), timings, "pose")
         idx = jnp.asarray([result.match], np.int32)
         best, shift, _, fraction = _timed(
-            timings, "pose", self._kernels.pose_at, bevs, structures, idx
+            timings, "pose", self._kernels.pose_at, images, structures, idx
         )
         headings = result.headings.copy()
         headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
         translation = alignment.shift_metres(np.asarray(shift + fraction)[0], voxel, size)
         result = dataclasses.replace(result, headings=headings, translation=translation)
         if self.config.nearest_scans and np.hypot(*translation) > self.config.nearest_beyond:
-            result = self._nearest_scan(bevs, yaws, result, timings)
+            result = self._nearest_scan(images, yaws, result, timings)
         return result
 
-    def _nearest_scan(self, bevs, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
+    def _structure_images(self, scan, moves: np.ndarray, timings, stage: str) -> jax.Array:
+        """``[M, S, S]`` structure images of a scan seen from its sensor moved by ``moves``
+        ``[M, 3]`` (:func:`~c2f_jax.alignment.scan_structure_images`)."""
+        points = getattr(scan, "points", scan)
+        source = str(getattr(scan, "source", "scan"))
+        voxel = self.model_config.voxel
+        return _timed(timings, stage, alignment.scan_structure_images, points, moves, voxel, source)
+
+    def _nearest_scan(self, images, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
         """``result`` with, as its match, the database scan within ``nearest_scans`` indices of
-        it whose translation (aligned with the query's pose views ``bevs``, turned by ``yaws``)
+        it whose translation (aligned with the query's pose views ``images``, turned by ``yaws``)
         is shortest among those peaking at least ``NEAREST_PEAK`` times as high as the match,
         if shorter than the match's by ``NEAREST_MARGIN`` m; the match's score and the rest of
         the ranking follow it."""
@@ -304,7 +317,7 @@ class PlaceRecognizer:
         rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
         structures = self._store.data["structure"]
         best, shift, peak, fraction = _timed(
-            timings, "pose", self._kernels.pose_at, bevs, structures, jnp.asarray(rows, np.int32)
+            timings, "pose", self._kernels.pose_at, images, structures, jnp.asarray(rows, np.int32)
         )
         voxel, size = self.model_config.voxel, structures.shape[-2]
         moved = alignment.shift_metres(np.asarray(shift + fraction), voxel, size)
@@ -340,9 +353,10 @@ class PlaceRecognizer:
         spectra = None
         turned_from = self._turned_from
         if self.config.aligns:
-            structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # oblique, align_yaws
+            structure = jnp.concatenate([bevs[:1], bevs[turned_from:]])  # the oblique views
+            turned = self._structure_images(scan, self._align_moves, timings, "align")
             keys["structure"], spectra = _timed(
-                timings, "align", self._kernels.structure_views, structure
+                timings, "align", self._kernels.structure_views, structure, turned
             )
         extra = self._encode_shifted(bevs[1 : turned_from + len(self.config.oblique)], timings)
         probed = self._with_probe(views, extra[self._probe_rows], keys, timings)

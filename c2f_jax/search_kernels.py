@@ -62,10 +62,12 @@ def search_kernels(network):
         return alignment.pack(alignment.structure_image(bevs, network.config.voxel))
 
     @jax.jit
-    def structure_views(bevs):
-        """``(packed structure of bevs[0], spectra of it under every quarter turn and of
-        bevs[1:])``: the query's database key and its views for the tie-break, one pass."""
+    def structure_views(bevs, turned):
+        """``(packed structure of bevs[0], spectra of it under every quarter turn, of
+        bevs[1:] and of the structure images turned [A, S, S])``: the query's database key and
+        its views for the tie-break, one pass."""
         images = alignment.structure_image(bevs, network.config.voxel)
+        images = jnp.concatenate([images, turned])
         return alignment.pack(images[0]), alignment.view_spectra(alignment.query_views(images))
 
     @jax.jit
@@ -74,10 +76,10 @@ def search_kernels(network):
         return alignment.phase_peaks(spectra, jnp.take(structures, idx, axis=0))
 
     @jax.jit
-    def pose_at(bevs, structures, idx):
-        """:func:`~c2f_jax.alignment.phase_peaks` of the query's views ``bevs`` ``[Y, X, Y,
-        Z]`` (turned by the searched yaws) against the database rows ``idx``."""
-        spectra = alignment.view_spectra(alignment.structure_image(bevs, network.config.voxel))
+    def pose_at(images, structures, idx):
+        """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure images ``[Y, S, S]``
+        (turned by the searched yaws) against the database rows ``idx``."""
+        spectra = alignment.view_spectra(images)
         return alignment.phase_peaks(spectra, jnp.take(structures, idx, axis=0))
 
     return SearchKernels(

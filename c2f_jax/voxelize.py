@@ -21,7 +21,7 @@ MIN_BUCKET = 1024
 PAPER_GRID = VoxelConfig()
 
 
-def _cell_indices(points, config: VoxelConfig, xp):
+def cell_indices(points, config: VoxelConfig, xp=jnp):
     """Flat cell index of each point and whether it lies inside the crop. ``points``: [N, 3]."""
     nx, ny, nz = config.shape
     lo = xp.asarray([config.x_range[0], config.y_range[0], config.z_range[0]], dtype=points.dtype)
@@ -46,7 +46,7 @@ def voxelize(
     Points outside the crop or non-finite are ignored. ``vmap`` over a leading batch axis works.
     """
     points = points.astype(jnp.float32)
-    flat, inside = _cell_indices(points, config, jnp)
+    flat, inside = cell_indices(points, config, jnp)
     finite = jnp.all(jnp.isfinite(points), axis=-1)
     total = int(np.prod(config.shape))
     target = jnp.where(mask & inside & finite, flat, total)  # out of bounds: dropped
@@ -68,18 +68,26 @@ def voxelize_shifted(
     ``offsets`` ``[S, 3]``: the third column turns the moved sensor by that yaw (radians,
     counter-clockwise), the grid of ``Rz(-yaw) (points - (dx, dy, 0))``; a quarter turn turns
     the grid as ``np.rot90(grid, -1, (0, 1))`` does."""
+    points = points.astype(jnp.float32)
+    return jax.vmap(lambda move: voxelize(moved_points(points, move), mask, config, dtype))(
+        sensor_moves(offsets)
+    )
+
+
+def sensor_moves(offsets: jax.Array) -> jax.Array:
+    """``[S, 2]`` or ``[S, 3]`` sensor moves -> ``[S, 3]`` ``(dx, dy, yaw)`` float32."""
     offsets = jnp.asarray(offsets, jnp.float32)
     if offsets.shape[-1] == 2:
         offsets = jnp.pad(offsets, ((0, 0), (0, 1)))
-    points = points.astype(jnp.float32)
+    return offsets
 
-    def view(move):
-        c, s = jnp.cos(move[2]), jnp.sin(move[2])
-        x, y = points[:, 0] - move[0], points[:, 1] - move[1]
-        moved = jnp.stack([c * x + s * y, c * y - s * x, points[:, 2]], axis=-1)
-        return voxelize(moved, mask, config, dtype)
 
-    return jax.vmap(view)(offsets)
+def moved_points(points: jax.Array, move: jax.Array) -> jax.Array:
+    """``points`` ``[N, 3]`` in the frame of the sensor moved by ``move`` = ``(dx, dy, yaw)``
+    (metres along its x and y, then turned counter-clockwise): ``Rz(-yaw) (p - (dx, dy, 0))``."""
+    c, s = jnp.cos(move[2]), jnp.sin(move[2])
+    x, y = points[:, 0] - move[0], points[:, 1] - move[1]
+    return jnp.stack([c * x + s * y, c * y - s * x, points[:, 2]], axis=-1)
 
 
 def shift_grid(bev: np.ndarray, di: int, dj: int = 0) -> np.ndarray:
@@ -100,7 +108,7 @@ def voxelize_numpy(points: np.ndarray, config: VoxelConfig = PAPER_GRID) -> np.n
     """Straightforward numpy reference of :func:`voxelize` for ``points`` ``[N, 3]``."""
     points = np.asarray(points, dtype=np.float32)
     points = points[np.all(np.isfinite(points), axis=1)]
-    flat, inside = _cell_indices(points, config, np)
+    flat, inside = cell_indices(points, config, np)
     grid = np.zeros(int(np.prod(config.shape)), np.uint8)
     grid[flat[inside]] = 1
     return grid.reshape(config.shape)
@@ -118,15 +126,21 @@ class PaddedPoints(NamedTuple):
     num_dropped: int  # non-finite rows removed
 
 
+def xyz_of(points: np.ndarray, source: str = "scan") -> np.ndarray:
+    """``[N, 3]`` float32 coordinates of ``points`` ``[N, >=3]`` (an error naming ``source``
+    for any other shape)."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"{source}: expected points of shape [N, 3+], got {points.shape}")
+    return points[:, :3].astype(np.float32, copy=False)
+
+
 def pad_points(points: np.ndarray, bucket: int | None = None, source: str = "scan") -> PaddedPoints:
     """Drop non-finite rows of ``points`` ``[N, >=3]`` and pad to a bucketed length.
 
     Warns (naming ``source``) when rows are dropped or the scan is empty.
     """
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] < 3:
-        raise ValueError(f"{source}: expected points of shape [N, 3+], got {points.shape}")
-    xyz = points[:, :3].astype(np.float32, copy=False)
+    xyz = xyz_of(points, source)
     finite = np.all(np.isfinite(xyz), axis=1)
     dropped = int(len(xyz) - finite.sum())
     if dropped:

@@ -13,7 +13,7 @@ from c2f_jax import alignment, metrics
 from c2f_jax.config import get_config
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 from c2f_jax.training.synthetic import SyntheticSequence
-from c2f_jax.voxelize import voxelize_numpy
+from c2f_jax.voxelize import voxelize_numpy, voxelize_scan_shifted
 
 SMALL = get_config("small")
 
@@ -37,6 +37,34 @@ def test_structure_image_keeps_columns_above_the_ground_and_pools():
     image = np.asarray(alignment.structure_image(jnp.asarray(bev), voxel))
     assert image.shape == (128, 128)
     assert set(zip(*np.nonzero(image))) == {(15, 20), (127, 0)}
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["tiny", "small", "paper"]))
+def test_structure_images_of_moved_points_equal_those_of_the_moved_bevs(seed, name):
+    """The images scattered straight from the points (only those high enough kept) are the
+    structure images of the BEVs voxelized from the moved sensor, cell for cell, with points
+    on the height cut, outside the crop and non-finite among them."""
+    voxel = get_config(name).voxel
+    rng = np.random.default_rng(seed)
+    points = rng.uniform([-80, -80, -6], [80, 80, 5], (3000, 3)).astype(np.float32)
+    first = int(np.ceil((alignment.MIN_HEIGHT - voxel.z_range[0]) / voxel.cell_size[2]))
+    points[:300, 2] = voxel.z_range[0] + first * voxel.cell_size[2]  # on the cut
+    points[300:310] = np.nan
+    moves = np.concatenate(
+        [rng.uniform(-8, 8, (5, 2)), rng.uniform(-np.pi, np.pi, (5, 1))], axis=1
+    ).astype(np.float32)
+    with pytest.warns(UserWarning, match="NaN"):
+        bevs = voxelize_scan_shifted(points, moves, voxel)
+    expected = np.asarray(alignment.structure_image(bevs, voxel))
+    images = np.asarray(alignment.scan_structure_images(points, moves, voxel))
+    assert images.dtype == bool and expected.any()
+    np.testing.assert_array_equal(images, expected)
+
+
+def test_structure_images_name_the_scan_with_a_bad_shape():
+    with pytest.raises(ValueError, match="scan-3: expected points of shape"):
+        alignment.scan_structure_images(np.zeros(5), np.zeros((1, 3)), SMALL.voxel, "scan-3")
 
 
 @pytest.mark.parametrize("turn", [0, 2])
