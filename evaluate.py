@@ -173,6 +173,12 @@ flags.DEFINE_integer(
 flags.DEFINE_float(
     "nearest_beyond", None, "Metres for --nearest_scans. Default: RecognizerConfig's (7.5)."
 )
+flags.DEFINE_integer(
+    "nearest_steps",
+    None,
+    "Steps of --nearest_scans at most, each from the last one's match while it is still farther "
+    "than --nearest_beyond; 1: one step. Default: RecognizerConfig's (12).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

@@ -99,6 +99,7 @@ TURN_OPTIONS = {
     "nearest_scans": "a match farther than --nearest-beyond metres is replaced by the nearest of "
     "the database scans this many indices around it (0: off)",
     "nearest_beyond": "metres for --nearest-scans",
+    "nearest_steps": "steps of --nearest-scans at most, each from the last one's match (1: one)",
 }
 
 

@@ -69,7 +69,8 @@ class EvalConfig:
     many more re-ranked with the weighted Scan Context distance, the first ``k`` verified (0: off);
     ``pose_yaws``: degrees searched about the match's heading for its relative pose;
     ``nearest_scans`` / ``nearest_beyond``: a match farther than that many metres replaced by
-    the nearest of the database scans that many indices around it (0: off; see
+    the nearest of the database scans that many indices around it, ``nearest_steps`` times at
+    most (0: off; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -108,6 +109,7 @@ class EvalConfig:
     pose_yaws: tuple[float, ...] = RecognizerConfig.pose_yaws
     nearest_scans: int = RecognizerConfig.nearest_scans
     nearest_beyond: float = RecognizerConfig.nearest_beyond
+    nearest_steps: int = RecognizerConfig.nearest_steps
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -479,6 +481,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         pose_yaws=config.pose_yaws,
         nearest_scans=config.nearest_scans,
         nearest_beyond=config.nearest_beyond,
+        nearest_steps=config.nearest_steps,
     )
 
 

@@ -35,8 +35,9 @@ if TYPE_CHECKING:
 FORMAT = "c2f-jax-map/1"
 _META_KEYS = ("size", "model", "params", "recognizer", "dtypes")
 # recognizer config fields added since the format's first version, with the value that gives
-# back the recognizer of a map saved before them (a field that changes no match, pose_yaws,
-# takes its default: an old map gets the closures' relative pose too)
+# back the recognizer of a map saved before them; the others take their defaults: those acting
+# after the ranking (pose_yaws, nearest_scans, nearest_steps) give an old map the closures'
+# relative pose and the nearest scan of the matched place too
 _ADDED_FIELDS = {"select_context_extra": 0}
 
 

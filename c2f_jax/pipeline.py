@@ -294,7 +294,7 @@ class PlaceRecognizer:
         headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
         translation = alignment.shift_metres(np.asarray(shift + fraction)[0], voxel, size)
         result = dataclasses.replace(result, headings=headings, translation=translation)
-        if self.config.nearest_scans and np.hypot(*translation) > self.config.nearest_beyond:
+        if self.config.nearest_scans:
             result = self._nearest_scan(images, yaws, result, timings)
         return result
 
@@ -307,38 +307,53 @@ class PlaceRecognizer:
         return _timed(timings, stage, alignment.scan_structure_images, points, moves, voxel, source)
 
     def _nearest_scan(self, images, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
-        """``result`` with, as its match, the database scan within ``nearest_scans`` indices of
-        it whose translation (aligned with the query's pose views ``images``, turned by ``yaws``)
-        is shortest among those peaking at least ``NEAREST_PEAK`` times as high as the match,
-        if shorter than the match's by ``NEAREST_MARGIN`` m; the match's score and the rest of
-        the ranking follow it."""
-        match, reach = result.match, self.config.nearest_scans
-        rows = np.arange(match - reach, match + reach + 1)
-        rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
+        """``result`` with, as its match, the scan a walk along the database reaches: from the
+        match, up to ``nearest_steps`` times while its translation is longer than
+        ``nearest_beyond``, the database scan within ``nearest_scans`` indices whose
+        translation (aligned with the query's pose views ``images``, turned by ``yaws``) is
+        shortest among those peaking at least ``NEAREST_PEAK`` times as high as the current
+        one, if shorter than its by ``NEAREST_MARGIN`` m. The match's score and the rest of
+        the ranking follow the new match."""
         structures = self._store.data["structure"]
-        best, shift, peak, fraction = _timed(
-            timings, "pose", self._kernels.pose_at, images, structures, jnp.asarray(rows, np.int32)
-        )
         voxel, size = self.model_config.voxel, structures.shape[-2]
-        moved = alignment.shift_metres(np.asarray(shift + fraction), voxel, size)
-        lengths = np.hypot(moved[:, 0], moved[:, 1])
-        peak = np.asarray(peak)
-        lengths[peak < NEAREST_PEAK * peak[reach]] = np.inf  # row ``reach``: the match itself
-        nearest = int(np.argmin(lengths))
-        if not lengths[nearest] < np.hypot(*result.translation) - NEAREST_MARGIN:
+        reach = self.config.nearest_scans
+        match, heading, translation, peak_at = result.match, None, result.translation, None
+        for _ in range(self.config.nearest_steps):
+            if not np.hypot(*translation) > self.config.nearest_beyond:
+                break
+            rows = np.arange(match - reach, match + reach + 1)
+            rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
+            best, shift, peak, fraction = _timed(
+                timings,
+                "pose",
+                self._kernels.pose_at,
+                images,
+                structures,
+                jnp.asarray(rows, np.int32),
+            )
+            moved = alignment.shift_metres(np.asarray(shift + fraction), voxel, size)
+            lengths = np.hypot(moved[:, 0], moved[:, 1])
+            peak = np.asarray(peak)
+            peak_at = peak[reach] if peak_at is None else peak_at  # row ``reach``: the match
+            lengths[peak < NEAREST_PEAK * peak_at] = np.inf
+            nearest = int(np.argmin(lengths))
+            if not lengths[nearest] < np.hypot(*translation) - NEAREST_MARGIN:
+                break
+            match, translation, peak_at = int(rows[nearest]), moved[nearest], peak[nearest]
+            heading = metrics.wrap_degrees(yaws[int(best[nearest])])
+        if heading is None:
             return result
-        scan = int(rows[nearest])
-        keep = result.ranking != scan
+        keep = result.ranking != match
 
         def first(value, values: np.ndarray) -> np.ndarray:
             return np.concatenate([[value], values[keep]])[: len(keep)]
 
         return dataclasses.replace(
             result,
-            ranking=first(scan, result.ranking),
+            ranking=first(match, result.ranking),
             ranking_scores=first(result.ranking_scores[0], result.ranking_scores),
-            headings=first(metrics.wrap_degrees(yaws[int(best[nearest])]), result.headings),
-            translation=moved[nearest],
+            headings=first(heading, result.headings),
+            translation=translation,
         )
 
     def _embed_query(self, scan, timings):

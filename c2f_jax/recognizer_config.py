@@ -126,8 +126,11 @@ class RecognizerConfig:
     views too, and of those whose correlation peaks at least ``NEAREST_PEAK`` times as high as
     the match's, the one whose translation is shortest, by at least ``NEAREST_MARGIN`` metres,
     becomes the match (its place's score kept): the scan of the matched place nearest the
-    query. Costs, for those queries only, the FFTs of ``2 nearest_scans`` more structure images
-    against the pose views.
+    query. ``nearest_steps`` (default 12 since the thirty-seventh session; 1: the thirty-sixth
+    session's single step) repeats that from the new match while its translation is still
+    longer than ``nearest_beyond``: a walk along the database's drive towards the query. Costs,
+    for those queries only, the FFTs of ``2 nearest_scans`` more structure images against the
+    pose views per step.
     """
 
     mode: str = "cf"
@@ -159,6 +162,7 @@ class RecognizerConfig:
     pose_yaws: tuple[float, ...] = POSE_YAWS
     nearest_scans: int = 5
     nearest_beyond: float = 7.5
+    nearest_steps: int = 12
 
     def __post_init__(self):
         for name, unit in NUMBER_LISTS:
@@ -206,10 +210,10 @@ class RecognizerConfig:
                 f"verify_views must be >= 0 and needs mode 'cf', got {self.verify_views} "
                 f"in mode {self.mode!r}"
             )
-        if self.nearest_scans < 0 or not self.nearest_beyond >= 0:
+        if self.nearest_scans < 0 or not self.nearest_beyond >= 0 or self.nearest_steps < 1:
             raise ValueError(
-                f"nearest_scans and nearest_beyond must be >= 0, got {self.nearest_scans}, "
-                f"{self.nearest_beyond}"
+                f"nearest_scans and nearest_beyond must be >= 0 and nearest_steps >= 1, got "
+                f"{self.nearest_scans}, {self.nearest_beyond}, {self.nearest_steps}"
             )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")

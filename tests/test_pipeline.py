@@ -804,3 +804,24 @@ def test_nearest_scans_moves_a_far_match_to_the_nearest_scan_of_its_place():
             ranked = result.ranking[result.ranking >= 0]
             assert ranked[0] == result.match and len(set(ranked)) == len(ranked)
     assert farther >= 1
+
+
+def test_nearest_steps_walk_a_far_match_along_the_drive_to_the_nearest_scan():
+    """A drive along a road (scans 2 m apart) and queries 8 m past its last database scan, up
+    to 36 m past its first, with a window of 2 scans (4 m): one step moves a far match at most
+    4 m; walking it (``nearest_steps``) reaches the database scan nearest the query."""
+    seq = SyntheticSequence(num_scans=40, seed=1, spacing=2.0, density=600)
+    net, params = tiny_network()
+    base = _RecognizerConfig(mode="cf", k=4, exclude=0, threshold=-1.0, nearest_scans=2)
+    short = 0
+    for query in (14, 16, 18):
+        database = list(range(query - 4))  # the first leg, out along x; the last 8 m behind
+        matches = {}
+        for steps in (1, 12):
+            rec = PlaceRecognizer(net, params, dataclasses.replace(base, nearest_steps=steps))
+            for i in database:
+                rec.add(np.asarray(seq[i].points)[:, :3])
+            matches[steps] = rec.query(np.asarray(seq[query].points)[:, :3]).match
+        assert matches[12] == database[-1]
+        short += matches[1] != database[-1]
+    assert short >= 1

@@ -39,6 +39,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         pose_yaws=(),
         nearest_scans=0,
         nearest_beyond=7.5,
+        nearest_steps=12,
         render_workers=1,
         out=tmp_path,
     )
