@@ -173,6 +173,10 @@ def test_bad_config():
         RecognizerConfig(verify_turns=3)
     with pytest.raises(ValueError, match="verify_penalty"):
         RecognizerConfig(verify_penalty=-0.1)
+    with pytest.raises(ValueError, match="nearest_steps >= 1, got 5, 7.5, 0"):
+        RecognizerConfig(nearest_steps=0)
+    with pytest.raises(ValueError, match="nearest_scans and nearest_beyond must be >= 0"):
+        RecognizerConfig(nearest_beyond=-1.0)
 
 
 @pytest.mark.parametrize(
