@@ -65,6 +65,11 @@ def _turns_by(degrees) -> np.ndarray:
     return moves
 
 
+def _points_of(scan) -> tuple[np.ndarray, str]:
+    """``(points [N, 3+], source)`` of a ``Scan`` or a bare point array (source ``"scan"``)."""
+    return getattr(scan, "points", scan), str(getattr(scan, "source", "scan"))
+
+
 def _timed(timings: dict[str, float], stage: str, fn, *args):
     start = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
@@ -186,8 +191,7 @@ class PlaceRecognizer:
         """``[1 + S + O, X, Y, Z]``: the BEV of a scan (``Scan`` or ``[N, 3+]``), then, if
         ``shifted``, the BEVs seen from its sensor moved by each of ``config.shifts`` and
         ``config.verify_shifts`` and turned by each of ``config.oblique``."""
-        points = getattr(scan, "points", scan)
-        source = str(getattr(scan, "source", "scan"))
+        points, source = _points_of(scan)
         voxel = self.model_config.voxel
         if not (shifted and len(self._offsets) > 1):
             return _timed(timings, "voxelize", voxelize_scan, points, voxel, source)[None]
@@ -286,31 +290,31 @@ class PlaceRecognizer:
         centres = [c for c in centres if np.isfinite(c)]
         yaws = (np.asarray(centres)[:, None] + np.asarray(self.config.pose_yaws)).ravel()
         images = self._structure_images(scan, _turns_by(-yaws), timings, "pose")
+        spectra = _timed(timings, "pose", alignment.view_spectra, images)
         idx = jnp.asarray([result.match], np.int32)
         best, shift, _, fraction = _timed(
-            timings, "pose", self._kernels.pose_at, images, structures, idx
+            timings, "pose", self._kernels.align_at, spectra, structures, idx
         )
         headings = result.headings.copy()
         headings[0] = metrics.wrap_degrees(yaws[int(best[0])])
         translation = alignment.shift_metres(np.asarray(shift + fraction)[0], voxel, size)
         result = dataclasses.replace(result, headings=headings, translation=translation)
         if self.config.nearest_scans:
-            result = self._nearest_scan(images, yaws, result, timings)
+            result = self._nearest_scan(spectra, yaws, result, timings)
         return result
 
     def _structure_images(self, scan, moves: np.ndarray, timings, stage: str) -> jax.Array:
         """``[M, S, S]`` structure images of a scan seen from its sensor moved by ``moves``
         ``[M, 3]`` (:func:`~c2f_jax.alignment.scan_structure_images`)."""
-        points = getattr(scan, "points", scan)
-        source = str(getattr(scan, "source", "scan"))
+        points, source = _points_of(scan)
         voxel = self.model_config.voxel
         return _timed(timings, stage, alignment.scan_structure_images, points, moves, voxel, source)
 
-    def _nearest_scan(self, images, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
+    def _nearest_scan(self, spectra, yaws: np.ndarray, result: QueryResult, timings) -> QueryResult:
         """``result`` with, as its match, the scan a walk along the database reaches: from the
         match, up to ``nearest_steps`` times while its translation is longer than
         ``nearest_beyond``, the database scan within ``nearest_scans`` indices whose
-        translation (aligned with the query's pose views ``images``, turned by ``yaws``) is
+        translation (aligned with the query's pose views, ``spectra`` turned by ``yaws``) is
         shortest among those peaking at least ``NEAREST_PEAK`` times as high as the current
         one, if shorter than its by ``NEAREST_MARGIN`` m. The match's score and the rest of
         the ranking follow the new match."""
@@ -326,8 +330,8 @@ class PlaceRecognizer:
             best, shift, peak, fraction = _timed(
                 timings,
                 "pose",
-                self._kernels.pose_at,
-                images,
+                self._kernels.align_at,
+                spectra,
                 structures,
                 jnp.asarray(rows, np.int32),
             )
@@ -384,7 +388,7 @@ class PlaceRecognizer:
         """``keys`` + ``"context"``, the scan's Scan Context ``[R, S]``, when fusing it."""
         if not self.config.uses_context:
             return keys
-        points = np.asarray(getattr(scan, "points", scan))
+        points = np.asarray(_points_of(scan)[0])
         context = _timed(timings, "context", scan_context.scan_context, points)
         return {**keys, "context": context}
 

@@ -25,7 +25,6 @@ class SearchKernels(NamedTuple):
     structure: Callable
     structure_views: Callable
     align_at: Callable
-    pose_at: Callable
 
 
 @functools.lru_cache(maxsize=8)
@@ -75,13 +74,6 @@ def search_kernels(network):
         """:func:`~c2f_jax.alignment.phase_peaks` against the database rows ``idx``."""
         return alignment.phase_peaks(spectra, jnp.take(structures, idx, axis=0))
 
-    @jax.jit
-    def pose_at(images, structures, idx):
-        """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure images ``[Y, S, S]``
-        (turned by the searched yaws) against the database rows ``idx``."""
-        spectra = alignment.view_spectra(images)
-        return alignment.phase_peaks(spectra, jnp.take(structures, idx, axis=0))
-
     return SearchKernels(
-        select, verify_at, verify_pairs_at, prepare, structure, structure_views, align_at, pose_at
+        select, verify_at, verify_pairs_at, prepare, structure, structure_views, align_at
     )
