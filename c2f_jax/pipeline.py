@@ -318,33 +318,32 @@ class PlaceRecognizer:
         shortest among those peaking at least ``NEAREST_PEAK`` times as high as the current
         one, if shorter than its by ``NEAREST_MARGIN`` m. The match's score and the rest of
         the ranking follow the new match."""
-        structures = self._store.data["structure"]
-        voxel, size = self.model_config.voxel, structures.shape[-2]
+        voxel = self.model_config.voxel
+        size = self._store.data["structure"].shape[-2]
         reach = self.config.nearest_scans
         match, heading, translation, peak_at = result.match, None, result.translation, None
+        aligned: dict[int, tuple[int, np.ndarray, float]] = {}  # row: (view, metres [2], peak)
         for _ in range(self.config.nearest_steps):
             if not np.hypot(*translation) > self.config.nearest_beyond:
                 break
-            rows = np.arange(match - reach, match + reach + 1)
-            rows = np.where((rows >= 0) & (rows < result.num_database), rows, match)  # one shape
-            best, shift, peak, fraction = _timed(
-                timings,
-                "pose",
-                self._kernels.align_at,
-                spectra,
-                structures,
-                jnp.asarray(rows, np.int32),
-            )
-            moved = alignment.shift_metres(np.asarray(shift + fraction), voxel, size)
+            rows = np.arange(max(0, match - reach), min(result.num_database, match + reach + 1))
+            new = rows[[int(r) not in aligned for r in rows]]  # each row aligned once per walk
+            if len(new):
+                best, shift, peak, fraction = self._align(
+                    spectra, new, timings, "pose", most=2 * reach + 1
+                )
+                cells = shift.astype(np.float32) + fraction  # as the pose search adds them
+                moved = alignment.shift_metres(cells, voxel, size)
+                aligned.update(zip(new.tolist(), zip(best.tolist(), moved, peak.tolist())))
+            views, moved, peak = (np.asarray(part) for part in zip(*(aligned[r] for r in rows)))
             lengths = np.hypot(moved[:, 0], moved[:, 1])
-            peak = np.asarray(peak)
-            peak_at = peak[reach] if peak_at is None else peak_at  # row ``reach``: the match
+            peak_at = aligned[match][2] if peak_at is None else peak_at
             lengths[peak < NEAREST_PEAK * peak_at] = np.inf
             nearest = int(np.argmin(lengths))
             if not lengths[nearest] < np.hypot(*translation) - NEAREST_MARGIN:
                 break
             match, translation, peak_at = int(rows[nearest]), moved[nearest], peak[nearest]
-            heading = metrics.wrap_degrees(yaws[int(best[nearest])])
+            heading = metrics.wrap_degrees(yaws[int(views[nearest])])
         if heading is None:
             return result
         keep = result.ranking != match
@@ -526,11 +525,13 @@ class PlaceRecognizer:
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
 
-    def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align"):
+    def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align", most: int = 0):
         """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure views against the
         database scans ``rows`` ``[M]``: ``(view [M], shift [M, 2] cells, peak [M], fraction
-        [M, 2])``, in calls padded to 2, 4 or 8 rows (a few compiled shapes)."""
-        idx = np.zeros(max(2, 1 << (len(rows) - 1).bit_length()), np.int32)
+        [M, 2])``, in calls padded to 2, 4, 8, ... rows or to ``most`` (if >= M) when fewer (a
+        few compiled shapes)."""
+        padded = max(2, 1 << (len(rows) - 1).bit_length())
+        idx = np.zeros(padded if not len(rows) <= most < padded else most, np.int32)
         idx[: len(rows)] = rows
         structures = self._store.data["structure"]
         out = _timed(timings, stage, self._kernels.align_at, spectra, structures, jnp.asarray(idx))

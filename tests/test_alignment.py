@@ -201,3 +201,21 @@ def test_the_recognizer_picks_the_aligned_tie(weight):
         assert tied_r.score == pytest.approx(score, abs=1e-6)
         moved += tied_r.match != plain.match
     assert moved > 0
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 11), st.sampled_from([(32, 3), (128, 26)]))
+def test_a_rows_phase_peak_does_not_depend_on_the_rows_aligned_beside_it(seed, count, shape):
+    """The law the nearest scan's walk relies on when it aligns each database row once and
+    reuses it: ``phase_peaks`` of a row is the same, bit for bit, in a batch of any size
+    (``shape``: image size and views; 128 and 26: the small model's pose search)."""
+    size, views = shape
+    rng = np.random.default_rng(seed)
+    images = rng.random((count + views, size, size)) < 0.1
+    packed = alignment.pack(jnp.asarray(images))
+    spectra = alignment.view_spectra(jnp.asarray(images[:views]))
+    together = alignment.phase_peaks(spectra, packed[views:])
+    for row in range(count):
+        alone = alignment.phase_peaks(spectra, packed[views + row : views + row + 1])
+        for part, single in zip(together, alone):
+            np.testing.assert_array_equal(np.asarray(part)[row], np.asarray(single)[0])
