@@ -528,8 +528,8 @@ class PlaceRecognizer:
     def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align", most: int = 0):
         """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure views against the
         database scans ``rows`` ``[M]``: ``(view [M], shift [M, 2] cells, peak [M], fraction
-        [M, 2])``, in calls padded to 2, 4, 8, ... rows or to ``most`` (if >= M) when fewer (a
-        few compiled shapes)."""
+        [M, 2])``, in calls padded to the next power of two rows (at least 2), or to ``most``
+        rows when that holds them and is fewer (a few compiled shapes)."""
         padded = max(2, 1 << (len(rows) - 1).bit_length())
         idx = np.zeros(padded if not len(rows) <= most < padded else most, np.int32)
         idx[: len(rows)] = rows
