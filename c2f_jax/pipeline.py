@@ -531,7 +531,7 @@ class PlaceRecognizer:
         [M, 2])``, in calls padded to the next power of two rows (at least 2), or to ``most``
         rows when that holds them and is fewer (a few compiled shapes)."""
         padded = max(2, 1 << (len(rows) - 1).bit_length())
-        idx = np.zeros(padded if not len(rows) <= most < padded else most, np.int32)
+        idx = np.zeros(min(padded, most) if len(rows) <= most else padded, np.int32)
         idx[: len(rows)] = rows
         structures = self._store.data["structure"]
         out = _timed(timings, stage, self._kernels.align_at, spectra, structures, jnp.asarray(idx))
