@@ -10,6 +10,7 @@ DOCS = [
     ROOT / "README.md",
     ROOT / "c2f_jax" / "pretrained" / "small" / "TRAINING.md",
     ROOT / "docs" / "results" / "HISTORY.md",
+    ROOT / "docs" / "DESIGN.md",
 ]
 LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
 
