@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -75,6 +76,19 @@ def _timed(timings: dict[str, float], stage: str, fn, *args):
     out = jax.block_until_ready(fn(*args))
     timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
     return out
+
+
+class _Ranked(NamedTuple):
+    """One mode's ranking of a query's candidates, each ``[R]`` (``view_taus`` ``[R, T]``):
+    the fields of :class:`QueryResult` that the mode fills."""
+
+    ranking: np.ndarray
+    scores: np.ndarray
+    taus: np.ndarray
+    view_taus: np.ndarray | None = None
+    headings: np.ndarray | None = None
+    context: np.ndarray | None = None
+    shifts: np.ndarray | None = None
 
 
 class PlaceRecognizer:
@@ -419,97 +433,122 @@ class PlaceRecognizer:
             return QueryResult(
                 index, 0, empty_i, empty_f, empty_f, empty_i, empty_f, False, timings
             )
-        db = self._store.data
         idx, dist = _timed(
             timings,
             "select",
             self._kernels.select,
             keys["probe"],
-            db["desc"],
+            self._store.data["desc"],
             num_database,
             cfg.depth,
             keys["penalty"],
         )
         idx, dist = np.asarray(idx), np.asarray(dist, np.float64)
-        taus = np.full(len(idx), np.nan)
-        context = shifts = view_taus = headings = None
         if cfg.mode == "ad":
-            ranking, scores = idx, np.where(idx >= 0, descriptor_similarity(dist), np.nan)
+            scores = np.where(idx >= 0, descriptor_similarity(dist), np.nan)
+            ranked = _Ranked(idx, scores, np.full(len(idx), np.nan))
         elif cfg.mode == "cf":
-            at = np.arange(cfg.k)  # the verified candidates' positions in ``idx``
-            if cfg.reranks_context:
-                reach = idx[: cfg.k + cfg.select_context_extra]
-                reach_context = self._context_curves(keys["context"], reach, timings)
-                at = context_order(dist[: len(reach)], reach_context[1], cfg.select_context_weight)
-                at = at[: cfg.k]
-            pool = idx[at]
-            if "union" in keys:
-                extra = _timed(
-                    timings,
-                    "select",
-                    self._kernels.select,
-                    keys["union"],
-                    db["union"],
-                    num_database,
-                    cfg.k,
-                )[0]
-                extra = np.asarray(extra)
-                extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
-                pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
-            if cfg.reranks_context:
-                chosen = [part[at] for part in reach_context]
-                if len(pool) > cfg.k:  # the union's candidates
-                    more = self._context_curves(keys["context"], pool[cfg.k :], timings)
-                    chosen = [np.concatenate(pair) for pair in zip(chosen, more)]
-                curves, pool_context, pool_shifts = chosen
-            elif cfg.uses_context:
-                curves, pool_context, pool_shifts = self._context_curves(
-                    keys["context"], pool, timings
-                )
-            if cfg.verify_views:
-                context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
-                pool_views = self._verify_nearest(feat, pool, context_headings, timings)
-            else:
-                pool_views = self._verify(feat, pool, len(pool), timings)
-            pool_taus, pool_headings = self._best_view(pool_views)
-            if cfg.uses_context:
-                refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
-                pool_headings = np.where(pool >= 0, refined, np.nan)
-            taus[at] = pool_taus[: cfg.k]
-            view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
-            view_taus[at] = pool_views[: cfg.k]
-            if cfg.fuses_context:
-                context, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
-                context[at], shifts[at] = pool_context[: cfg.k], pool_shifts[: cfg.k]
-                pool_taus = pool_taus - cfg.context_weight * pool_context
-            if cfg.aligns:
-                order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
-            else:
-                order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
-            order = order[pool[order] >= 0]
-            rest = idx[(idx >= 0) & ~np.isin(idx, pool)]
-            pad = max(0, len(idx) - len(order) - len(rest))
-            ranking = np.concatenate([pool[order], rest, np.full(pad, -1)])[: len(idx)]
-            tail = np.full(len(rest) + pad, np.nan)
-            scores = np.concatenate([pool_taus[order], tail])[: len(idx)]
-            headings = np.concatenate([pool_headings[order], tail])[: len(idx)]
+            ranked = self._rank_verified(feat, keys, idx, dist, num_database, timings)
         else:
-            all_views = self._verify(feat, np.arange(num_database), cfg.chunk, timings)
-            all_taus, all_headings = self._best_view(all_views)
-            taus = np.where(idx >= 0, all_taus[np.maximum(idx, 0)], np.nan)
-            view_taus = np.where(idx[:, None] >= 0, all_views[np.maximum(idx, 0)], np.nan)
-            order = np.argsort(-all_taus, kind="stable")[: len(idx)]
-            pad = len(idx) - len(order)
-            ranking = np.concatenate([order, np.full(pad, -1)])
-            scores = np.concatenate([all_taus[order], np.full(pad, np.nan)])
-            headings = np.concatenate([all_headings[order], np.full(pad, np.nan)])
+            ranked = self._rank_all(feat, idx, num_database, timings)
+        ranking, scores = ranked.ranking, ranked.scores
         accepted = bool(ranking[0] >= 0 and scores[0] >= cfg.threshold)
         pairs = cfg.k * (2 if cfg.union_turns > 1 else 1)
         verified = {"ad": 0, "cf": pairs, "exhaustive": num_database}[cfg.mode]
         return QueryResult(
-            index, num_database, idx, dist, taus, ranking, scores, accepted, timings, verified,
-            context, shifts, view_taus, headings,
+            index, num_database, idx, dist, ranked.taus, ranking, scores, accepted, timings,
+            verified, ranked.context, ranked.shifts, ranked.view_taus, ranked.headings,
         )  # fmt: skip
+
+    def _verified_pool(self, keys, idx: np.ndarray, dist: np.ndarray, num_database, timings):
+        """``(at [K], pool [P], context)``: the positions in ``idx`` of the ``k`` candidates
+        verified (the descriptor's first ``k``, or those of its first ``k +
+        select_context_extra`` that Scan Context orders first), the database rows verified
+        (those, then the union's own candidates, ``-1`` padding) and their Scan Context
+        ``(curves [P, S], distances [P], shifts [P])`` when the config uses it (else ``None``)."""
+        cfg = self.config
+        at = np.arange(cfg.k)
+        if cfg.reranks_context:
+            reach = idx[: cfg.k + cfg.select_context_extra]
+            reach_context = self._context_curves(keys["context"], reach, timings)
+            at = context_order(dist[: len(reach)], reach_context[1], cfg.select_context_weight)
+            at = at[: cfg.k]
+        pool = idx[at]
+        if "union" in keys:
+            extra = _timed(
+                timings,
+                "select",
+                self._kernels.select,
+                keys["union"],
+                self._store.data["union"],
+                num_database,
+                cfg.k,
+            )[0]
+            extra = np.asarray(extra)
+            extra = extra[(extra >= 0) & ~np.isin(extra, pool)]
+            pool = np.concatenate([pool, extra, np.full(cfg.k - len(extra), -1)])
+        context = None
+        if cfg.reranks_context:
+            context = [part[at] for part in reach_context]
+            if len(pool) > cfg.k:  # the union's candidates
+                more = self._context_curves(keys["context"], pool[cfg.k :], timings)
+                context = [np.concatenate(pair) for pair in zip(context, more)]
+        elif cfg.uses_context:
+            context = self._context_curves(keys["context"], pool, timings)
+        return at, pool, context
+
+    def _rank_verified(self, feat, keys, idx, dist, num_database, timings) -> _Ranked:
+        """``cf``: the verified candidates (:meth:`_verified_pool`) ranked by their best view's
+        tau (minus ``context_weight`` x Scan Context distance), near ties broken by structure,
+        then the rest of ``idx`` unscored."""
+        cfg = self.config
+        at, pool, context = self._verified_pool(keys, idx, dist, num_database, timings)
+        if cfg.verify_views:
+            curves, _, pool_shifts = context
+            context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
+            pool_views = self._verify_nearest(feat, pool, context_headings, timings)
+        else:
+            pool_views = self._verify(feat, pool, len(pool), timings)
+        pool_taus, pool_headings = self._best_view(pool_views)
+        if cfg.uses_context:
+            curves = context[0]
+            refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
+            pool_headings = np.where(pool >= 0, refined, np.nan)
+        taus = np.full(len(idx), np.nan)
+        taus[at] = pool_taus[: cfg.k]
+        view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
+        view_taus[at] = pool_views[: cfg.k]
+        distances = shifts = None
+        if cfg.fuses_context:
+            _, pool_context, pool_shifts = context
+            distances, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
+            distances[at], shifts[at] = pool_context[: cfg.k], pool_shifts[: cfg.k]
+            pool_taus = pool_taus - cfg.context_weight * pool_context
+        if cfg.aligns:
+            order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
+        else:
+            order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
+        order = order[pool[order] >= 0]
+        rest = idx[(idx >= 0) & ~np.isin(idx, pool)]
+        pad = max(0, len(idx) - len(order) - len(rest))
+        ranking = np.concatenate([pool[order], rest, np.full(pad, -1)])[: len(idx)]
+        tail = np.full(len(rest) + pad, np.nan)
+        scores = np.concatenate([pool_taus[order], tail])[: len(idx)]
+        headings = np.concatenate([pool_headings[order], tail])[: len(idx)]
+        return _Ranked(ranking, scores, taus, view_taus, headings, distances, shifts)
+
+    def _rank_all(self, feat, idx: np.ndarray, num_database: int, timings) -> _Ranked:
+        """``exhaustive``: every database scan verified and ranked by its best view's tau."""
+        all_views = self._verify(feat, np.arange(num_database), self.config.chunk, timings)
+        all_taus, all_headings = self._best_view(all_views)
+        taus = np.where(idx >= 0, all_taus[np.maximum(idx, 0)], np.nan)
+        view_taus = np.where(idx[:, None] >= 0, all_views[np.maximum(idx, 0)], np.nan)
+        order = np.argsort(-all_taus, kind="stable")[: len(idx)]
+        pad = np.full(len(idx) - len(order), -1)
+        ranking = np.concatenate([order, pad])
+        scores = np.concatenate([all_taus[order], np.full(len(pad), np.nan)])
+        headings = np.concatenate([all_headings[order], np.full(len(pad), np.nan)])
+        return _Ranked(ranking, scores, taus, view_taus, headings)
 
     def _tie_break(self, spectra, pool: np.ndarray, taus: np.ndarray, timings) -> np.ndarray:
         """``[K]`` order of the candidates ``pool`` by ``taus`` with the near ties aligned by
