@@ -5,7 +5,8 @@ thirty-third session), without it (``context_weight=0`` too, before the thirtiet
 views at the quarter turns and oblique views only (``align_yaws=()``, before the twenty-ninth),
 with the narrower tie-break by tau of the thirteenth to twenty-sixth sessions, each candidate
 verified against only the 4 or 3 query views nearest its Scan Context heading (``verify_views``),
-without the closure's relative pose (``pose_yaws=()``, which also turns the nearest scan off),
+without the pose search (``pose_yaws=()``: the translation of the best structure view alone,
+no nearest scan),
 without the tie-break, without the oblique views, and with the query as it is (the paper), in
 one run.
 
@@ -46,7 +47,7 @@ SETTINGS = {
     },
     "4 views per candidate, nearest its Scan Context heading": {"verify_views": 4},
     "3 views per candidate, nearest its Scan Context heading": {"verify_views": 3},
-    "no relative pose (nor the nearest scan)": {"pose_yaws": ()},
+    "no pose search (nor the nearest scan)": {"pose_yaws": ()},
     "no structure tie-break": {"tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
     "the paper (one view)": {
