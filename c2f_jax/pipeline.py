@@ -503,15 +503,14 @@ class PlaceRecognizer:
         then the rest of ``idx`` unscored."""
         cfg = self.config
         at, pool, context = self._verified_pool(keys, idx, dist, num_database, timings)
+        curves, pool_context, pool_shifts = (None, None, None) if context is None else context
         if cfg.verify_views:
-            curves, _, pool_shifts = context
             context_headings = scan_context.shift_heading(pool_shifts, curves.shape[1])
             pool_views = self._verify_nearest(feat, pool, context_headings, timings)
         else:
             pool_views = self._verify(feat, pool, len(pool), timings)
         pool_taus, pool_headings = self._best_view(pool_views)
         if cfg.uses_context:
-            curves = context[0]
             refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
             pool_headings = np.where(pool >= 0, refined, np.nan)
         taus = np.full(len(idx), np.nan)
@@ -520,7 +519,6 @@ class PlaceRecognizer:
         view_taus[at] = pool_views[: cfg.k]
         distances = shifts = None
         if cfg.fuses_context:
-            _, pool_context, pool_shifts = context
             distances, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
             distances[at], shifts[at] = pool_context[: cfg.k], pool_shifts[: cfg.k]
             pool_taus = pool_taus - cfg.context_weight * pool_context
