@@ -7,6 +7,7 @@ precision-recall figures and no Scan Context; the README's tables come from ``ru
 
     python bench/recall_split.py --checkpoint DIR            # the shipped weights by default
     python bench/recall_split.py --k 50 --sequences 00 07
+    python bench/recall_split.py --mode ad --checkpoint DIR  # the descriptor alone, faster
 
 Prints Recall@1 / R@25 / R@1% of AD and Recall@1 / R@1% of CF per sequence and their means, and
 writes ``<out>/recall_split.json`` and, per sequence, ``<out>/runs/<name>/`` with the
@@ -41,7 +42,7 @@ from c2f_jax.pipeline import PlaceRecognizer
 from c2f_jax.report import jsonable
 
 SEQUENCES = ("00", "02", "05", "06", "07")
-EVAL_FIELDS = ("stride", "limit", "seed", "checkpoint", "k", "exclude", *TURN_OPTIONS)
+EVAL_FIELDS = ("stride", "limit", "seed", "checkpoint", "mode", "k", "exclude", *TURN_OPTIONS)
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -53,6 +54,12 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--stride", type=int, default=1)
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0, help="simulator world seed")
+    parser.add_argument(
+        "--mode",
+        choices=("cf", "ad"),
+        default="cf",
+        help="ad: the descriptor alone, nothing verified (its CF columns repeat AD's)",
+    )
     parser.add_argument("--k", type=int, default=25)
     parser.add_argument("--exclude", type=int, default=metrics.EXCLUDE)
     add_turn_options(parser)
@@ -105,8 +112,8 @@ def table(runs: dict[str, dict]) -> str:
         "AD R@1": lambda m: m["ad"]["recall_at_1"],
         "AD R@25": lambda m: m["ad"]["recall_at_n"][25],
         "AD R@1%": lambda m: m["ad"]["recall_at_1pct"],
-        "CF R@1": lambda m: m["cf"]["recall_at_1"],
-        "CF R@1%": lambda m: m["cf"]["recall_at_1pct"],
+        "CF R@1": lambda m: m.get("cf", m["ad"])["recall_at_1"],
+        "CF R@1%": lambda m: m.get("cf", m["ad"])["recall_at_1pct"],
     }
     lines = ["| sequence | revisits | " + " | ".join(cols) + " |", "|---" * (len(cols) + 2) + "|"]
     for name, m in runs.items():

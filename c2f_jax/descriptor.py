@@ -10,11 +10,17 @@ is no positional encoding, so the descriptor is invariant to any permutation of 
 feature map. ``range_frequencies = F > 0`` adds to every occupied cell a learned projection of
 ``F`` sine/cosine pairs of its distance from the sensor (the grid centre): the descriptor then
 knows *how far* each structure is, which tells places apart, while staying invariant to every
-permutation that keeps distances, such as rotating the feature map by 90 or 180 degrees. The
-convolutional encoder before it is not rotation-equivariant.
+permutation that keeps distances, such as rotating the feature map by 90 or 180 degrees.
+``distance_bins = B > 0`` adds to the self-attention's logit of every pair of cells a learned
+bias of the bin of their distance apart (zero at init), so a cell's context can weigh the
+structures at a given distance from it: the layout of the place, not only the ranges of its
+parts, still invariant to the permutations that keep distances. The convolutional encoder
+before it is not rotation-equivariant.
 """
 
 from __future__ import annotations
+
+import math
 
 import flax.linen as nn
 import jax
@@ -37,14 +43,21 @@ def masked_softmax(logits: jax.Array, key_mask: jax.Array) -> jax.Array:
 
 
 def masked_attention(
-    query: jax.Array, key: jax.Array, value: jax.Array, key_mask: jax.Array
+    query: jax.Array,
+    key: jax.Array,
+    value: jax.Array,
+    key_mask: jax.Array,
+    bias: jax.Array | None = None,
 ) -> jax.Array:
-    """``softmax(q k^T / sqrt(d)) v`` over the keys in ``key_mask``: ``[..., Nq, d]`` -> ``[..., Nq, dv]``.
+    """``softmax(q k^T / sqrt(d) + bias) v`` over the keys in ``key_mask``: ``[..., Nq, d]`` ->
+    ``[..., Nq, dv]``; ``bias`` broadcasts to ``[..., Nq, Nk]``.
 
     Normalizes after the value product (one pass less over the ``Nq x Nk`` weights); queries
     with no valid key get zeros.
     """
     logits = jnp.einsum("...qd,...kd->...qk", query, key) * (1.0 / jnp.sqrt(float(query.shape[-1])))
+    if bias is not None:
+        logits = logits + bias
     weights, total = _masked_exp(logits, key_mask)
     return jnp.einsum("...qk,...kv->...qv", weights, value) / total
 
@@ -61,6 +74,23 @@ def cell_ranges(h: int, w: int) -> jax.Array:
     i = (jnp.arange(h) + 0.5 - h / 2) / (h / 2)
     j = (jnp.arange(w) + 0.5 - w / 2) / (w / 2)
     return jnp.hypot(i[:, None], j[None, :]).reshape(h * w)
+
+
+# the bias is this times its parameter, so that optimizer steps of the learning rate's size
+# move it as far as the logits of the projections move
+DISTANCE_BIAS_SCALE = 4.0
+
+
+def distance_bins(h: int, w: int, bins: int, views: int = 1) -> jax.Array:
+    """``[views * h * w, views * h * w]`` int32 bin of the distance between two cell centres of
+    an ``h x w`` grid, ``bins`` equal bins from 0 to that of opposite corners; cells of different
+    views are compared by their grid positions."""
+    i, j = jnp.divmod(jnp.arange(h * w), w)
+    gap = jnp.hypot(i[:, None] - i[None, :], j[:, None] - j[None, :]).astype(jnp.float32)
+    index = jnp.minimum(
+        (gap * (bins / max(math.hypot(h - 1, w - 1), 1.0))).astype(jnp.int32), bins - 1
+    )
+    return jnp.tile(index, (views, views))
 
 
 def range_features(h: int, w: int, frequencies: int) -> jax.Array:
@@ -84,15 +114,23 @@ class MLP(nn.Module):
 
 
 class SelfAttention(nn.Module):
-    """``f + MLP(cat(f, softmax(QK^T/sqrt(C))V))`` over cells ``[B, N, C]`` with key mask ``[B, N]``."""
+    """``f + MLP(cat(f, softmax(QK^T/sqrt(C) + b)V))`` over cells ``[B, N, C]`` with key mask
+    ``[B, N]``; ``b`` is a learned bias per bin of ``pair_bins`` ``[N, N]`` (none if ``None``),
+    zero at init."""
 
     mlp_hidden: int
 
     @nn.compact
-    def __call__(self, f: jax.Array, mask: jax.Array) -> jax.Array:
+    def __call__(
+        self, f: jax.Array, mask: jax.Array, pair_bins: jax.Array | None = None, bins: int = 0
+    ) -> jax.Array:
         c = f.shape[-1]
         q, k, v = (nn.Dense(c, name=n)(f) for n in ("query", "key", "value"))
-        context = masked_attention(q, k, v, mask)
+        bias = None
+        if pair_bins is not None:
+            table = self.param("distance_bias", nn.initializers.zeros, (bins,), f.dtype)
+            bias = DISTANCE_BIAS_SCALE * table[pair_bins]
+        context = masked_attention(q, k, v, mask, bias)
         fused = MLP((self.mlp_hidden, self.mlp_hidden, c), name="mlp")(
             jnp.concatenate([f, context], -1)
         )
@@ -145,7 +183,8 @@ class Descriptor(nn.Module):
             position = range_features(h, w, cfg.range_frequencies).astype(f.dtype)
             f = f + nn.Dense(c, name="range")(position)
         f = f.reshape(b, t * h * w, c) * m[..., None]
-        f = SelfAttention(cfg.mlp_hidden, name="attention")(f, m > 0)
+        pairs = distance_bins(h, w, cfg.distance_bins, t) if cfg.distance_bins else None
+        f = SelfAttention(cfg.mlp_hidden, name="attention")(f, m > 0, pairs, cfg.distance_bins)
         v = NetVLAD(cfg.clusters, name="netvlad")(f, m)
         v = nn.Dense(cfg.dim, name="fc")(v)
         if cfg.context_gating:

@@ -45,9 +45,14 @@ VAL_SOURCES = "sim:proc1900:1900,sim:10+revisit:1910"
 def get_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.model = "small"
+    # changes to the preset, "section.field=value,...", e.g. "descriptor.distance_bins=16"
+    c.model_changes = ""
     c.seed = 0
     c.stages = "1,2"
     c.init_from = ""  # pretrained name or folder to start from (instead of a fresh init)
+    # a head whose config differs from init_from's keeps the parameters of the same path and
+    # shape (the rest start fresh) instead of starting fresh whole
+    c.init_keep_matching = False
     c.export_dir = ""  # where each stage's best weights are exported (load_pretrained layout)
     c.export_dtype = "float16"  # storage dtype of exported weights ("" keeps float32)
 

@@ -7,7 +7,7 @@ import pytest
 from nets_helpers import random_bev, tiny_net, tiny_params
 
 from c2f_jax.config import get_config
-from c2f_jax.descriptor import NetVLAD, cell_ranges, masked_softmax
+from c2f_jax.descriptor import NetVLAD, cell_ranges, distance_bins, masked_softmax
 from c2f_jax.model import Network
 
 
@@ -134,6 +134,66 @@ def test_range_encoding_sees_where_cells_are(feats):
     shuffled = feat.reshape(1, h * w, c)[:, perm].reshape(feat.shape)
     gap = np.linalg.norm(net.describe(params, shuffled) - net.describe(params, feat))
     assert gap > 1e-2
+
+
+def _layout_net_and_params(bins: int = 4, bias=(0.0, 1.5, -2.0, 0.5)):
+    """The ranged tiny network with ``bins`` distance bins, its bias table set to ``bias``."""
+    net, ranged = _ranged_net_and_params()
+    cfg = net.config
+    net = Network(cfg.replace(descriptor=dataclasses.replace(cfg.descriptor, distance_bins=bins)))
+    params = jax.tree_util.tree_map(lambda x: x, ranged)
+    params["descriptor"]["attention"]["distance_bias"] = jnp.asarray(bias, jnp.float32)
+    return net, params, ranged
+
+
+def test_distance_bins_of_a_grid():
+    bins = np.asarray(distance_bins(3, 4, 5))
+    assert bins.shape == (12, 12) and bins.dtype == np.int32
+    np.testing.assert_array_equal(bins, bins.T)
+    assert np.all(np.diag(bins) == 0) and bins[0, 11] == 4  # opposite corners: the last bin
+    assert bins[0, 1] == 1  # a cell apart: 1 of the diagonal's 5 cells
+    np.testing.assert_array_equal(distance_bins(3, 4, 5, views=2), np.tile(bins, (2, 2)))
+
+
+def test_a_zero_distance_bias_changes_nothing(feats):
+    net, params, ranged = _layout_net_and_params(bias=(0.0,) * 4)
+    plain, _ = _ranged_net_and_params()
+    np.testing.assert_allclose(
+        net.describe(params, feats[1]), plain.describe(ranged, feats[1]), rtol=1e-5, atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("turns", [1, 2, 3])
+def test_distance_bias_keeps_rotation_invariance(feats, turns):
+    net, params, _ = _layout_net_and_params()
+    feat = feats[1]
+    rotated = np.ascontiguousarray(np.rot90(feat, turns, axes=(1, 2)))
+    np.testing.assert_allclose(
+        net.describe(params, rotated), net.describe(params, feat), rtol=1e-4, atol=1e-5
+    )
+
+
+def test_distance_bias_sees_the_layout(feats):
+    """Swapping two cells at the same range moves structure relative to the rest: with the
+    range encoding alone the descriptor cannot tell, with the distance bias it can."""
+    net, params, ranged = _layout_net_and_params()
+    plain, _ = _ranged_net_and_params()
+    feat = feats[1][:1]
+    h, w, c = feat.shape[1:]
+    ranges = np.asarray(cell_ranges(h, w))
+    flat = feat.reshape(h * w, c)
+    occupied = np.flatnonzero(np.asarray(net.feature_mask(feat)).reshape(h * w))
+    a, b = next(
+        (a, b) for a in occupied for b in occupied if a < b and np.isclose(ranges[a], ranges[b])
+    )  # two occupied cells at the same range
+    swapped = flat.copy()
+    swapped[[a, b]] = flat[[b, a]]
+    swapped = swapped.reshape(feat.shape)
+    np.testing.assert_allclose(
+        plain.describe(ranged, swapped), plain.describe(ranged, feat), rtol=1e-4, atol=1e-5
+    )
+    gap = np.linalg.norm(net.describe(params, swapped) - net.describe(params, feat))
+    assert gap > 1e-4
 
 
 def _turning_net(turns: int):

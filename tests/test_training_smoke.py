@@ -229,3 +229,34 @@ def test_init_from_weights_with_another_head_config(tmp_path):
     c.init_from, c.stages = str(tmp_path / "wider"), "1,2,3"
     with pytest.raises(checkpointing.CheckpointMismatchError, match="encoder"):
         loop.initial_params(c, TINY, Network(TINY))
+
+
+def test_init_keep_matching_grows_a_head(tmp_path):
+    """With ``init_keep_matching``, a head given a new parameter keeps the loaded ones."""
+    saved = Network(TINY).init(jax.random.PRNGKey(5))
+    checkpointing.export_pretrained(tmp_path / "plain", TINY, saved, {})
+    c = tiny_config.get_config()
+    c.init_from, c.stages, c.init_keep_matching = str(tmp_path / "plain"), "2", True
+    c.model_changes = "descriptor.distance_bins=3"
+    grown = run_config.model_config(c)
+    assert grown.descriptor.distance_bins == 3 and grown.encoder == TINY.encoder
+    params = loop.initial_params(c, grown, Network(grown))
+    attention = params["descriptor"]["attention"]
+    np.testing.assert_array_equal(attention.pop("distance_bias"), np.zeros(3))
+    jax.tree.map(np.testing.assert_array_equal, params["descriptor"], saved["descriptor"])
+    jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ("descriptor.bins=3", "not a field"),
+        ("head.dim=3", "not a field"),
+        ("descriptor.dim=x", "literal"),
+    ],
+)
+def test_model_changes_refuses_what_it_cannot_apply(changes, message):
+    c = tiny_config.get_config()
+    c.model_changes = changes
+    with pytest.raises(ValueError, match=message):
+        run_config.model_config(c)

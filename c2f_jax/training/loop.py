@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import json
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -201,7 +202,8 @@ def configured_stages(config) -> set[int]:
 
 
 def initial_params(config, model: ModelConfig, net: Network) -> dict:
-    """Fresh parameters, or ``init_from``'s; a head whose config changed starts fresh.
+    """Fresh parameters, or ``init_from``'s; a head whose config changed starts fresh (or, with
+    ``init_keep_matching``, keeps the parameters of the same path and shape).
 
     That head must be trained by one of the configured stages; any other difference (name
     aside) is a :class:`CheckpointMismatchError`.
@@ -221,8 +223,22 @@ def initial_params(config, model: ModelConfig, net: Network) -> dict:
                 "retrain it"
             )
         fresh = net.init(jax.random.PRNGKey(config.seed)) if fresh is None else fresh
-        params[field] = fresh[field]
+        params[field] = (
+            _keep_matching(params.get(field, {}), fresh[field])
+            if config.get("init_keep_matching", False)
+            else fresh[field]
+        )
     return params
+
+
+def _keep_matching(loaded, fresh):
+    """``fresh`` with every leaf that ``loaded`` has at the same path, with the same shape."""
+    if not isinstance(fresh, Mapping):
+        same = getattr(loaded, "shape", None) == getattr(fresh, "shape", ())
+        return loaded if same else fresh
+    if not isinstance(loaded, Mapping):
+        return fresh
+    return {key: _keep_matching(loaded.get(key), value) for key, value in fresh.items()}
 
 
 def export_run(

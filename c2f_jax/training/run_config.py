@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,7 +18,26 @@ CONFIG_FILE = "config.json"
 
 
 def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
-    return get_config(config.model)
+    """The preset ``config.model`` with ``config.model_changes`` applied."""
+    return with_changes(get_config(config.model), config.get("model_changes", ""))
+
+
+def with_changes(model: ModelConfig, changes: str) -> ModelConfig:
+    """``model`` with ``"section.field=value,..."`` applied (values as Python literals)."""
+    for item in filter(None, (part.strip() for part in changes.split(","))):
+        name, _, text = item.partition("=")
+        section, _, field = name.strip().partition(".")
+        part = getattr(model, section, None)
+        if not dataclasses.is_dataclass(part) or field not in {
+            f.name for f in dataclasses.fields(part)
+        }:
+            raise ValueError(f"model_changes: {name.strip()!r} is not a field of the model config")
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            raise ValueError(f"model_changes: {item!r}: {text!r} is not a literal") from None
+        model = model.replace(**{section: dataclasses.replace(part, **{field: value})})
+    return model
 
 
 def num_pools(model: ModelConfig) -> int:
