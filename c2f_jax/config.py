@@ -71,8 +71,9 @@ class DescriptorConfig:
 
     ``range_frequencies``: 0 (the paper) or the number of sine/cosine pairs of the cell's
     distance from the sensor added to its feature; ``distance_bins``: 0 (the paper) or the
-    number of bins of the distance between two cells whose learned bias the self-attention adds
-    (see :mod:`c2f_jax.descriptor`).
+    number of bins of the distance between two cells whose learned bias the self-attention adds;
+    ``layout_bins``: 0 (the paper) or the number of distance bins of the occupancy around each
+    cell whose learned projection is added to its feature (see :mod:`c2f_jax.descriptor`).
     ``turns``: 1 (the paper) describes the BEV feature of the scan; 2 (or 4) pools the cells of
     the features of the scan and of the scan turned by 180 degrees (by every quarter turn), so
     the descriptor of a scan turned that way is the same: a reverse revisit looks like a
@@ -85,6 +86,7 @@ class DescriptorConfig:
     context_gating: bool = True
     range_frequencies: int = 0
     distance_bins: int = 0
+    layout_bins: int = 0
     turns: int = 1
 
     def __post_init__(self):

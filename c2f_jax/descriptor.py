@@ -11,6 +11,9 @@ feature map. ``range_frequencies = F > 0`` adds to every occupied cell a learned
 ``F`` sine/cosine pairs of its distance from the sensor (the grid centre): the descriptor then
 knows *how far* each structure is, which tells places apart, while staying invariant to every
 permutation that keeps distances, such as rotating the feature map by 90 or 180 degrees.
+``layout_bins = B > 0`` adds to every cell a learned projection (zero at init) of its
+:func:`occupancy_layout`, how much of the grid is occupied at each of ``B`` distances from it:
+where a structure stands relative to the others, not only how far from the sensor.
 ``distance_bins = B > 0`` adds to the self-attention's logit of every pair of cells a learned
 bias of the bin of their distance apart (zero at init), so a cell's context can weigh the
 structures at a given distance from it: the layout of the place, not only the ranges of its
@@ -91,6 +94,16 @@ def distance_bins(h: int, w: int, bins: int, views: int = 1) -> jax.Array:
         (gap * (bins / max(math.hypot(h - 1, w - 1), 1.0))).astype(jnp.int32), bins - 1
     )
     return jnp.tile(index, (views, views))
+
+
+def occupancy_layout(mask: jax.Array, bins: int) -> jax.Array:
+    """``[B, T, h, w]`` occupancy -> ``[B, T, h * w, bins]``: for each cell, the occupied fraction
+    of the grid's cells in each :func:`distance_bins` bin of distance from it (a shape context
+    of the cell, unchanged by the permutations that keep distances)."""
+    b, t, h, w = mask.shape
+    ring = jax.nn.one_hot(distance_bins(h, w, bins), bins, dtype=mask.dtype)  # [hw, hw, bins]
+    cells = jnp.maximum(jnp.sum(ring, axis=1), 1.0)  # [hw, bins]
+    return jnp.einsum("ijk,btj->btik", ring, mask.reshape(b, t, h * w)) / cells
 
 
 def range_features(h: int, w: int, frequencies: int) -> jax.Array:
@@ -182,6 +195,11 @@ class Descriptor(nn.Module):
         if cfg.range_frequencies:
             position = range_features(h, w, cfg.range_frequencies).astype(f.dtype)
             f = f + nn.Dense(c, name="range")(position)
+        if cfg.layout_bins:
+            layout = occupancy_layout(m.reshape(b, t, h, w), cfg.layout_bins)
+            f = f + nn.Dense(c, use_bias=False, kernel_init=nn.initializers.zeros, name="layout")(
+                layout
+            )
         f = f.reshape(b, t * h * w, c) * m[..., None]
         pairs = distance_bins(h, w, cfg.distance_bins, t) if cfg.distance_bins else None
         f = SelfAttention(cfg.mlp_hidden, name="attention")(f, m > 0, pairs, cfg.distance_bins)

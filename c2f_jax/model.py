@@ -83,8 +83,9 @@ class Network:
     def init(self, rng: jax.Array) -> Params:
         """All parameters ``{'encoder', 'descriptor', 'overlap'}``, float32, drawn from ``rng``.
 
-        Kernels ~ N(0, 1/fan_in), NetVLAD centres ~ N(0, 1/C), biases 0, norm scales 1. One
-        normal draw for the whole tree (compiles in a fraction of per-layer initializers' time).
+        Kernels ~ N(0, 1/fan_in) (those of :data:`ZERO_AT_INIT` 0), NetVLAD centres ~ N(0, 1/C),
+        biases 0, norm scales 1. One normal draw for the whole tree (compiles in a fraction of
+        per-layer initializers' time).
         """
         params = _init_params(self.param_shapes(), rng)
         if self.config.overlap.similarity_temperature > 0:
@@ -298,13 +299,17 @@ class Network:
             )
 
 
+# kernels of inputs added to a trained network's features: zero, so they change nothing at first
+ZERO_AT_INIT = ("descriptor/layout/kernel",)
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _init_draw(shapes: tuple, rng: jax.Array) -> list[jax.Array]:
     sizes = [math.prod(shape) for _, shape in shapes]
     noise = jax.random.normal(rng, (sum(sizes),), jnp.float32)
     out, start = [], 0
     for (name, shape), size in zip(shapes, sizes):
-        if name.endswith("bias"):
+        if name.endswith(("bias", *ZERO_AT_INIT)):
             out.append(jnp.zeros(shape, jnp.float32))
         elif name.endswith("scale"):
             out.append(jnp.ones(shape, jnp.float32))

@@ -7,7 +7,13 @@ import pytest
 from nets_helpers import random_bev, tiny_net, tiny_params
 
 from c2f_jax.config import get_config
-from c2f_jax.descriptor import NetVLAD, cell_ranges, distance_bins, masked_softmax
+from c2f_jax.descriptor import (
+    NetVLAD,
+    cell_ranges,
+    distance_bins,
+    masked_softmax,
+    occupancy_layout,
+)
 from c2f_jax.model import Network
 
 
@@ -136,13 +142,27 @@ def test_range_encoding_sees_where_cells_are(feats):
     assert gap > 1e-2
 
 
-def _layout_net_and_params(bins: int = 4, bias=(0.0, 1.5, -2.0, 0.5)):
-    """The ranged tiny network with ``bins`` distance bins, its bias table set to ``bias``."""
+LAYOUT_OPTIONS = ("distance_bins", "layout_bins")
+
+
+def _layout_net_and_params(option: str, zero: bool = False):
+    """The ranged tiny network with 4 bins of ``option``, the new parameters random (or zero,
+    as at init), and the ranged network's parameters."""
     net, ranged = _ranged_net_and_params()
     cfg = net.config
-    net = Network(cfg.replace(descriptor=dataclasses.replace(cfg.descriptor, distance_bins=bins)))
+    net = Network(cfg.replace(descriptor=dataclasses.replace(cfg.descriptor, **{option: 4})))
+    grown = net.init(jax.random.key(0))
     params = jax.tree_util.tree_map(lambda x: x, ranged)
-    params["descriptor"]["attention"]["distance_bias"] = jnp.asarray(bias, jnp.float32)
+    part, name = ("attention", "distance_bias") if option == "distance_bins" else (None, "layout")
+    rng = np.random.default_rng(7)
+    if part:
+        shape = grown["descriptor"][part][name].shape
+        params["descriptor"][part][name] = jnp.asarray(rng.normal(size=shape) * (not zero))
+    else:
+        layer = grown["descriptor"][name]
+        assert not np.any(layer["kernel"]), "zero at init"
+        noise = rng.normal(size=layer["kernel"].shape) * (not zero)
+        params["descriptor"][name] = {"kernel": jnp.asarray(noise, jnp.float32)}
     return net, params, ranged
 
 
@@ -155,17 +175,29 @@ def test_distance_bins_of_a_grid():
     np.testing.assert_array_equal(distance_bins(3, 4, 5, views=2), np.tile(bins, (2, 2)))
 
 
-def test_a_zero_distance_bias_changes_nothing(feats):
-    net, params, ranged = _layout_net_and_params(bias=(0.0,) * 4)
+def test_occupancy_layout_counts_the_cells_around():
+    mask = np.zeros((1, 1, 3, 3), np.float32)
+    mask[0, 0, 0, 0] = 1.0
+    layout = np.asarray(occupancy_layout(jnp.asarray(mask), 2))[0, 0]
+    # the far corner: its first bin (distance < 1.41) holds 4 cells, none occupied; the second
+    # the 5 others, one of them the occupied corner
+    np.testing.assert_allclose(layout[8], [0.0, 0.2])
+    np.testing.assert_allclose(layout[0], [0.25, 0.0])  # the corner itself, in its first bin
+
+
+@pytest.mark.parametrize("option", LAYOUT_OPTIONS)
+def test_a_new_layout_option_at_init_changes_nothing(feats, option):
+    net, params, ranged = _layout_net_and_params(option, zero=True)
     plain, _ = _ranged_net_and_params()
     np.testing.assert_allclose(
         net.describe(params, feats[1]), plain.describe(ranged, feats[1]), rtol=1e-5, atol=1e-6
     )
 
 
+@pytest.mark.parametrize("option", LAYOUT_OPTIONS)
 @pytest.mark.parametrize("turns", [1, 2, 3])
-def test_distance_bias_keeps_rotation_invariance(feats, turns):
-    net, params, _ = _layout_net_and_params()
+def test_layout_options_keep_rotation_invariance(feats, option, turns):
+    net, params, _ = _layout_net_and_params(option)
     feat = feats[1]
     rotated = np.ascontiguousarray(np.rot90(feat, turns, axes=(1, 2)))
     np.testing.assert_allclose(
@@ -173,19 +205,23 @@ def test_distance_bias_keeps_rotation_invariance(feats, turns):
     )
 
 
-def test_distance_bias_sees_the_layout(feats):
-    """Swapping two cells at the same range moves structure relative to the rest: with the
-    range encoding alone the descriptor cannot tell, with the distance bias it can."""
-    net, params, ranged = _layout_net_and_params()
+@pytest.mark.parametrize("option", LAYOUT_OPTIONS)
+def test_layout_options_see_the_layout(feats, option):
+    """Moving a cell to an empty one at the same range moves structure relative to the rest: with the
+    range encoding alone the descriptor cannot tell, with either layout option it can."""
+    net, params, ranged = _layout_net_and_params(option)
     plain, _ = _ranged_net_and_params()
     feat = feats[1][:1]
     h, w, c = feat.shape[1:]
     ranges = np.asarray(cell_ranges(h, w))
     flat = feat.reshape(h * w, c)
-    occupied = np.flatnonzero(np.asarray(net.feature_mask(feat)).reshape(h * w))
+    occupied = np.asarray(net.feature_mask(feat)).reshape(h * w)
     a, b = next(
-        (a, b) for a in occupied for b in occupied if a < b and np.isclose(ranges[a], ranges[b])
-    )  # two occupied cells at the same range
+        (a, b)
+        for a in np.flatnonzero(occupied)
+        for b in np.flatnonzero(~occupied)
+        if np.isclose(ranges[a], ranges[b])
+    )  # an occupied and an empty cell at the same range
     swapped = flat.copy()
     swapped[[a, b]] = flat[[b, a]]
     swapped = swapped.reshape(feat.shape)
