@@ -28,6 +28,7 @@ import math
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from c2f_jax.config import TURNS, DescriptorConfig
 
@@ -84,16 +85,16 @@ def cell_ranges(h: int, w: int) -> jax.Array:
 DISTANCE_BIAS_SCALE = 4.0
 
 
-def distance_bins(h: int, w: int, bins: int, views: int = 1) -> jax.Array:
+def distance_bins(h: int, w: int, bins: int, views: int = 1) -> np.ndarray:
     """``[views * h * w, views * h * w]`` int32 bin of the distance between two cell centres of
     an ``h x w`` grid, ``bins`` equal bins from 0 to that of opposite corners; cells of different
-    views are compared by their grid positions."""
-    i, j = jnp.divmod(jnp.arange(h * w), w)
-    gap = jnp.hypot(i[:, None] - i[None, :], j[:, None] - j[None, :]).astype(jnp.float32)
-    index = jnp.minimum(
-        (gap * (bins / max(math.hypot(h - 1, w - 1), 1.0))).astype(jnp.int32), bins - 1
+    views are compared by their grid positions. A constant of the shapes (numpy, not traced)."""
+    i, j = np.divmod(np.arange(h * w), w)
+    gap = np.hypot(i[:, None] - i[None, :], j[:, None] - j[None, :])
+    index = np.minimum(
+        (gap * (bins / max(math.hypot(h - 1, w - 1), 1.0))).astype(np.int32), bins - 1
     )
-    return jnp.tile(index, (views, views))
+    return np.tile(index, (views, views))
 
 
 def occupancy_layout(mask: jax.Array, bins: int) -> jax.Array:
@@ -101,9 +102,9 @@ def occupancy_layout(mask: jax.Array, bins: int) -> jax.Array:
     of the grid's cells in each :func:`distance_bins` bin of distance from it (a shape context
     of the cell, unchanged by the permutations that keep distances)."""
     b, t, h, w = mask.shape
-    ring = jax.nn.one_hot(distance_bins(h, w, bins), bins, dtype=mask.dtype)  # [hw, hw, bins]
-    cells = jnp.maximum(jnp.sum(ring, axis=1), 1.0)  # [hw, bins]
-    return jnp.einsum("ijk,btj->btik", ring, mask.reshape(b, t, h * w)) / cells
+    ring = np.eye(bins, dtype=np.float32)[distance_bins(h, w, bins)]  # [hw, hw, bins]
+    ring = ring / np.maximum(ring.sum(axis=1, keepdims=True), 1.0)
+    return jnp.einsum("ijk,btj->btik", ring.astype(mask.dtype), mask.reshape(b, t, h * w))
 
 
 def range_features(h: int, w: int, frequencies: int) -> jax.Array:

@@ -178,11 +178,11 @@ def test_distance_bins_of_a_grid():
 def test_occupancy_layout_counts_the_cells_around():
     mask = np.zeros((1, 1, 3, 3), np.float32)
     mask[0, 0, 0, 0] = 1.0
-    layout = np.asarray(occupancy_layout(jnp.asarray(mask), 2))[0, 0]
-    # the far corner: its first bin (distance < 1.41) holds 4 cells, none occupied; the second
-    # the 5 others, one of them the occupied corner
-    np.testing.assert_allclose(layout[8], [0.0, 0.2])
-    np.testing.assert_allclose(layout[0], [0.25, 0.0])  # the corner itself, in its first bin
+    layout = np.asarray(occupancy_layout(jnp.asarray(mask), 3))[0, 0]
+    # bins of 0.94 cells: the far corner's first holds itself, its second the 3 cells 1-1.4
+    # away, its third the 5 others, one of them the occupied corner
+    np.testing.assert_allclose(layout[8], [0.0, 0.0, 0.2], rtol=1e-6)
+    np.testing.assert_allclose(layout[0], [1.0, 0.0, 0.0])  # the corner itself
 
 
 @pytest.mark.parametrize("option", LAYOUT_OPTIONS)

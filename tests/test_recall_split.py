@@ -82,3 +82,22 @@ def test_recall_equals_the_full_evaluation(tmp_path, extra):
             seq.positions_2d, rankings, 10, metrics.RADIUS, 4, 6.0
         )
     assert kinds["split"] and kinds["split"] == kinds["full"]
+
+
+def test_the_descriptor_alone_gives_the_same_ad_recall(tmp_path):
+    """``--mode ad`` verifies nothing and gives the cf run's AD figures; its table's CF columns
+    repeat AD's."""
+    seq = ToySequence()
+    runs = {}
+    for mode in ("cf", "ad"):
+        config = toy_eval_config(
+            tmp_path / mode, plots=False, scan_context=False, mode=mode, **TURNED
+        )
+        with pytest.warns(UserWarning, match="untrained"):
+            runs[mode] = recall_split.sequence_recall(config, sequence=seq, progress=False)
+    assert "cf" not in runs["ad"]
+    for key in ("num_revisits", "recall_at_n", "recall_at_1", "recall_at_1pct"):
+        assert runs["ad"]["ad"][key] == runs["cf"]["ad"][key], key
+    row = recall_split.table({"toy": runs["ad"]}).splitlines()[2].split("|")[3:-1]
+    assert row[0] == row[3] and row[2] == row[4]  # AD R@1, R@1% = the "CF" columns
+    assert recall_split.parse(["--mode", "ad"]).mode == "ad"
