@@ -7,6 +7,7 @@
 #     ml-collections==1.1.0 orbax-checkpoint==0.12.13
 #   device run, carry [".whl"]:   timeout 590 bash bench/device_train.sh
 #   here, a dry run on the CPU:   SMOKE=1 bash bench/device_train.sh   (toy sizes, ~8 min)
+#   more flags for the small recipe: SMALL_ARGS="--config.model_changes=descriptor.layout_bins=16"
 #
 # Writes to $OUT (default .cache/device_out): device.log (versions, a pre-flight of the
 # checkpoint and training tests, timings, the step-rate table), train.log, paper.log,
@@ -40,7 +41,7 @@ if [[ ${SMOKE:-0} == 1 ]]; then  # the same steps at toy sizes, to check this sc
     --config.stage3.eval_every=5 --config.stage3.rank_pool=6 --config.stage3.rank_candidates=4 \
     --config.stage3.rank_val_queries=8 --config.stage3.val_pairs=8"
 else
-  PAPER_STEPS=30 PAPER_SCANS=40 SMALL_ARGS=""
+  PAPER_STEPS=30 PAPER_SCANS=40 SMALL_ARGS=${SMALL_ARGS:-}  # more flags for the small recipe
 fi
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/device.log"; }
 quiet() {  # progress bars out of the logs
