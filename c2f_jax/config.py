@@ -92,9 +92,10 @@ class DescriptorConfig:
     def __post_init__(self):
         if self.turns not in TURNS:
             raise ValueError(f"DescriptorConfig.turns must be one of {TURNS}, got {self.turns}")
-        if self.distance_bins < 0:
+        if min(self.distance_bins, self.layout_bins) < 0:
             raise ValueError(
-                f"DescriptorConfig.distance_bins must be >= 0, got {self.distance_bins}"
+                "DescriptorConfig: distance_bins and layout_bins must be >= 0, got "
+                f"{self.distance_bins} and {self.layout_bins}"
             )
 
 

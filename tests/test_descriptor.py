@@ -186,6 +186,12 @@ def test_occupancy_layout_counts_the_cells_around():
 
 
 @pytest.mark.parametrize("option", LAYOUT_OPTIONS)
+def test_layout_options_refuse_negative_bins(option):
+    with pytest.raises(ValueError, match=option):
+        dataclasses.replace(get_config("tiny").descriptor, **{option: -1})
+
+
+@pytest.mark.parametrize("option", LAYOUT_OPTIONS)
 def test_a_new_layout_option_at_init_changes_nothing(feats, option):
     net, params, ranged = _layout_net_and_params(option, zero=True)
     plain, _ = _ranged_net_and_params()

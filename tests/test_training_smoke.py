@@ -247,6 +247,14 @@ def test_init_keep_matching_grows_a_head(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
 
 
+def test_model_changes_take_tuples():
+    c = tiny_config.get_config()
+    c.model_changes = "encoder.blocks=((False, 3, 8), (True, 3, 16)), descriptor.layout_bins=2"
+    model = run_config.model_config(c)
+    assert model.encoder.blocks == ((False, 3, 8), (True, 3, 16))
+    assert model.descriptor.layout_bins == 2 and model.voxel == TINY.voxel
+
+
 @pytest.mark.parametrize(
     "changes, message",
     [

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import ml_collections
@@ -15,6 +16,7 @@ from c2f_jax.training.cache import ScanSet, build_caches, load_scan_set, parse_s
 from c2f_jax.training.data import AugmentConfig
 
 CONFIG_FILE = "config.json"
+_NEXT_CHANGE = re.compile(r",(?=\s*\w+\.\w+\s*=)")
 
 
 def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
@@ -23,8 +25,9 @@ def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
 
 
 def with_changes(model: ModelConfig, changes: str) -> ModelConfig:
-    """``model`` with ``"section.field=value,..."`` applied (values as Python literals)."""
-    for item in filter(None, (part.strip() for part in changes.split(","))):
+    """``model`` with ``"section.field=value,..."`` applied (values as Python literals, tuples
+    too: a comma starts a new change only before ``section.field=``)."""
+    for item in filter(None, (part.strip() for part in _NEXT_CHANGE.split(changes))):
         name, _, text = item.partition("=")
         section, _, field = name.strip().partition(".")
         part = getattr(model, section, None)
