@@ -129,20 +129,20 @@ class MLP(nn.Module):
 
 class SelfAttention(nn.Module):
     """``f + MLP(cat(f, softmax(QK^T/sqrt(C) + b)V))`` over cells ``[B, N, C]`` with key mask
-    ``[B, N]``; ``b`` is a learned bias per bin of ``pair_bins`` ``[N, N]`` (none if ``None``),
-    zero at init."""
+    ``[B, N]``; with ``distance_bins``, ``b`` is a learned bias (zero at init) per bin of
+    ``pair_bins`` ``[N, N]``."""
 
     mlp_hidden: int
+    distance_bins: int = 0
 
     @nn.compact
-    def __call__(
-        self, f: jax.Array, mask: jax.Array, pair_bins: jax.Array | None = None, bins: int = 0
-    ) -> jax.Array:
+    def __call__(self, f: jax.Array, mask: jax.Array, pair_bins: np.ndarray | None = None):
         c = f.shape[-1]
         q, k, v = (nn.Dense(c, name=n)(f) for n in ("query", "key", "value"))
         bias = None
-        if pair_bins is not None:
-            table = self.param("distance_bias", nn.initializers.zeros, (bins,), f.dtype)
+        if self.distance_bins:
+            shape = (self.distance_bins,)
+            table = self.param("distance_bias", nn.initializers.zeros, shape, f.dtype)
             bias = DISTANCE_BIAS_SCALE * table[pair_bins]
         context = masked_attention(q, k, v, mask, bias)
         fused = MLP((self.mlp_hidden, self.mlp_hidden, c), name="mlp")(
@@ -203,7 +203,7 @@ class Descriptor(nn.Module):
             )
         f = f.reshape(b, t * h * w, c) * m[..., None]
         pairs = distance_bins(h, w, cfg.distance_bins, t) if cfg.distance_bins else None
-        f = SelfAttention(cfg.mlp_hidden, name="attention")(f, m > 0, pairs, cfg.distance_bins)
+        f = SelfAttention(cfg.mlp_hidden, cfg.distance_bins, name="attention")(f, m > 0, pairs)
         v = NetVLAD(cfg.clusters, name="netvlad")(f, m)
         v = nn.Dense(cfg.dim, name="fc")(v)
         if cfg.context_gating:
