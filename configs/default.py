@@ -53,6 +53,8 @@ def get_config() -> ml_collections.ConfigDict:
     # a head whose config differs from init_from's keeps the parameters of the same path and
     # shape (the rest start fresh) instead of starting fresh whole
     c.init_keep_matching = False
+    # heads that start fresh although init_from has weights for them, e.g. "descriptor"
+    c.init_fresh = ""
     c.export_dir = ""  # where each stage's best weights are exported (load_pretrained layout)
     c.export_dtype = "float16"  # storage dtype of exported weights ("" keeps float32)
 

@@ -247,6 +247,25 @@ def test_init_keep_matching_grows_a_head(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
 
 
+def test_init_fresh_restarts_a_named_head(tmp_path):
+    """``init_fresh`` re-draws a head of the same config; only a stage that trains it may."""
+    saved = Network(TINY).init(jax.random.PRNGKey(5))
+    checkpointing.export_pretrained(tmp_path / "plain", TINY, saved, {})
+    c = tiny_config.get_config()
+    c.init_from, c.stages, c.init_fresh = str(tmp_path / "plain"), "2", "descriptor"
+    params = loop.initial_params(c, TINY, Network(TINY))
+    fresh = Network(TINY).init(jax.random.PRNGKey(c.seed))
+    jax.tree.map(np.testing.assert_array_equal, params["descriptor"], fresh["descriptor"])
+    jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
+    jax.tree.map(np.testing.assert_array_equal, params["overlap"], saved["overlap"])
+    c.init_fresh = "overlap"
+    with pytest.raises(checkpointing.CheckpointMismatchError, match="fresh overlap"):
+        loop.initial_params(c, TINY, Network(TINY))
+    c.init_fresh = "encoder"
+    with pytest.raises(ValueError, match="not heads"):
+        loop.initial_params(c, TINY, Network(TINY))
+
+
 def test_model_changes_take_tuples():
     c = tiny_config.get_config()
     c.model_changes = "encoder.blocks=((False, 3, 8), (True, 3, 16)), descriptor.layout_bins=2"

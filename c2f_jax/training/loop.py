@@ -203,30 +203,41 @@ def configured_stages(config) -> set[int]:
 
 def initial_params(config, model: ModelConfig, net: Network) -> dict:
     """Fresh parameters, or ``init_from``'s; a head whose config changed starts fresh (or, with
-    ``init_keep_matching``, keeps the parameters of the same path and shape).
+    ``init_keep_matching``, keeps the parameters of the same path and shape), and so does each
+    head that ``init_fresh`` names.
 
-    That head must be trained by one of the configured stages; any other difference (name
+    Such a head must be trained by one of the configured stages; any other difference (name
     aside) is a :class:`CheckpointMismatchError`.
     """
     if not config.init_from:
         return net.init(jax.random.PRNGKey(config.seed))
     loaded_model, params = ckpt_lib.load_pretrained(config.init_from)
     stages = configured_stages(config)
+    named_fresh = {h.strip() for h in str(config.get("init_fresh", "")).split(",") if h.strip()}
+    if named_fresh - set(_HEAD_STAGES):
+        raise ValueError(
+            f"init_fresh: {sorted(named_fresh - set(_HEAD_STAGES))} are not heads; "
+            f"known: {sorted(_HEAD_STAGES)}"
+        )
     params, fresh = dict(params), None
     for field in ("voxel", "encoder", "descriptor", "overlap"):
-        if getattr(loaded_model, field) == getattr(model, field):
+        changed = getattr(loaded_model, field) != getattr(model, field)
+        if not changed and field not in named_fresh:
             continue
         if not _HEAD_STAGES.get(field, set()) & stages:
+            why = (
+                f"weights are for model {loaded_model.name!r} with another {field} config than "
+                f"{model.name!r} asks for"
+                if changed
+                else f"init_fresh asks for a fresh {field}"
+            )
             raise ckpt_lib.CheckpointMismatchError(
-                f"{config.init_from}: weights are for model {loaded_model.name!r} with another "
-                f"{field} config than {model.name!r} asks for, and stages {sorted(stages)} do not "
-                "retrain it"
+                f"{config.init_from}: {why}, and stages {sorted(stages)} do not retrain it"
             )
         fresh = net.init(jax.random.PRNGKey(config.seed)) if fresh is None else fresh
+        keep = changed and config.get("init_keep_matching", False)
         params[field] = (
-            _keep_matching(params.get(field, {}), fresh[field])
-            if config.get("init_keep_matching", False)
-            else fresh[field]
+            _keep_matching(params.get(field, {}), fresh[field]) if keep else fresh[field]
         )
     return params
 
