@@ -100,7 +100,7 @@ def bench_config(name: str, repeats: int, params_dir: str | None) -> dict:
     feats = jnp.concatenate([net.encode(params, bevs[i : i + 1]) for i in range(k + 1)])
     query, cands = feats[0], feats[1:]
     entries = net.prepare_candidate(params, cands)
-    db = jax.random.normal(jax.random.key(1), (DB_SIZE, cfg.descriptor.dim))
+    db = jax.random.normal(jax.random.key(1), (DB_SIZE, cfg.descriptor.output_dim))
     db = db / jnp.linalg.norm(db, axis=1, keepdims=True)
     views = net.encode_turns(params, bevs[:1])  # the descriptor's turned views (1 unless turns > 1)
     desc = net.describe(params, views)[0]

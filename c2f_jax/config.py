@@ -78,6 +78,9 @@ class DescriptorConfig:
     the features of the scan and of the scan turned by 180 degrees (by every quarter turn), so
     the descriptor of a scan turned that way is the same: a reverse revisit looks like a
     same-direction one. It costs one encoder pass per turn.
+    ``members``: 1 (the paper) or the number of such heads, each of width ``dim``, whose
+    descriptors are concatenated (``[B, members * dim]``, still unit-norm): an ensemble of
+    independently trained heads (:mod:`c2f_jax.training.soup` ``--stack``).
     """
 
     mlp_hidden: int = 512
@@ -88,8 +91,16 @@ class DescriptorConfig:
     distance_bins: int = 0
     layout_bins: int = 0
     turns: int = 1
+    members: int = 1
+
+    @property
+    def output_dim(self) -> int:
+        """Width of the descriptor: ``members * dim``."""
+        return self.members * self.dim
 
     def __post_init__(self):
+        if self.members < 1:
+            raise ValueError(f"DescriptorConfig.members must be >= 1, got {self.members}")
         if self.turns not in TURNS:
             raise ValueError(f"DescriptorConfig.turns must be one of {TURNS}, got {self.turns}")
         if min(self.distance_bins, self.layout_bins) < 0:

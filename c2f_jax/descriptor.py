@@ -23,6 +23,7 @@ before it is not rotation-equivariant.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import flax.linen as nn
@@ -179,7 +180,9 @@ def quarter_turns(turns: int) -> tuple[int, ...]:
 
 
 class Descriptor(nn.Module):
-    """``[B, T, h, w, C]`` features of ``T`` views + ``[B, T, h, w]`` masks -> ``[B, dim]``.
+    """``[B, T, h, w, C]`` features of ``T`` views + ``[B, T, h, w]`` masks -> ``[B, dim]``
+    (``[B, members * dim]``: the heads ``member0 ...`` concatenated, divided by
+    ``sqrt(members)``, so squared distances are the mean of the heads').
 
     The cells of all views form one set (self-attention and NetVLAD run over ``T*h*w`` cells).
     A scan without any occupied cell gets a constant (parameter-only) descriptor.
@@ -190,6 +193,10 @@ class Descriptor(nn.Module):
     @nn.compact
     def __call__(self, feat: jax.Array, mask: jax.Array) -> jax.Array:
         cfg = self.config
+        if cfg.members > 1:
+            single = dataclasses.replace(cfg, members=1)
+            heads = [Descriptor(single, name=f"member{i}")(feat, mask) for i in range(cfg.members)]
+            return jnp.concatenate(heads, axis=-1) / jnp.sqrt(float(cfg.members))
         b, t, h, w, c = feat.shape
         m = mask.reshape(b, t * h * w).astype(feat.dtype)
         f = feat.reshape(b, t, h * w, c)

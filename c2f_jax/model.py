@@ -300,7 +300,7 @@ class Network:
 
 
 # kernels of inputs added to a trained network's features: zero, so they change nothing at first
-ZERO_AT_INIT = ("descriptor/layout/kernel",)
+ZERO_AT_INIT = ("/layout/kernel",)  # the descriptor's (of each member of an ensemble)
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -190,7 +190,7 @@ class PlaceRecognizer:
     def descriptors(self) -> np.ndarray:
         """``[len, D]`` descriptors of the inserted scans."""
         if self._store.data is None:
-            return np.zeros((0, self.model_config.descriptor.dim), np.float32)
+            return np.zeros((0, self.model_config.descriptor.output_dim), np.float32)
         return np.asarray(self._store.data["desc"][: len(self)])
 
     def embed(self, scan, timings: dict[str, float] | None = None, turns: int | None = None):

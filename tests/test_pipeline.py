@@ -153,6 +153,32 @@ def test_query_does_not_insert_and_add_does():
     assert rec.query(scans[0], exclude=2).num_database == 0
 
 
+def test_an_ensemble_descriptor_searches_its_concatenated_heads():
+    net, params = tiny_network()
+    config = net.config
+    wide = dataclasses.replace(config.descriptor, members=2)
+    ensemble = Network(dataclasses.replace(config, descriptor=wide))
+    other = net.init(jax.random.key(1))["descriptor"]
+    joint = {**params, "descriptor": {"member0": params["descriptor"], "member1": other}}
+    cfg = RecognizerConfig(
+        mode="ad", k=2, num_ranked=3, exclude=0, select_turns=1, shifts=(), oblique=()
+    )
+    rec = PlaceRecognizer(ensemble, joint, cfg)
+    assert rec.descriptors.shape == (0, 2 * config.descriptor.dim)
+    scans = toy()[1]
+    for i in (0, 15, 30):
+        rec.add(scans[i])
+    assert rec.descriptors.shape == (3, 2 * config.descriptor.dim)
+    heads = [PlaceRecognizer(net, p, cfg) for p in (params, {**params, "descriptor": other})]
+    for head in heads:
+        for i in (0, 15, 30):
+            head.add(scans[i])
+    r = rec.query(scans[16])
+    squared = np.mean([np.sum((h.descriptors - h.embed(scans[16])[1]) ** 2, -1) for h in heads], 0)
+    np.testing.assert_array_equal(r.candidates, np.argsort(squared))
+    np.testing.assert_allclose(r.distances, np.sqrt(np.sort(squared)), atol=1e-5)
+
+
 def test_growing_store_keeps_rows_across_growth():
     store = GrowingStore(capacity=2)
     for i in range(5):

@@ -103,3 +103,44 @@ def test_graft_takes_the_donor_network_over_other_encoders_and_cli(tmp_path, cap
     assert [p["best_step"] for p in record["graft"]["parents"]] == [1, 2]
     with pytest.raises(SystemExit, match="a base and a donor"):
         main([str(tmp_path / f) for f in ("x", "a", "d", "a")] + ["--graft"])
+
+
+def test_stack_makes_an_ensemble_whose_descriptor_concatenates_the_heads(tmp_path, capsys):
+    a, b = _two_heads()
+    checkpointing.export_pretrained(tmp_path / "a", TINY, a, {"best_step": 1})
+    checkpointing.export_pretrained(tmp_path / "b", TINY, b, {"best_step": 2})
+    main([str(tmp_path / "out"), str(tmp_path / "a"), str(tmp_path / "b"), "--stack"])
+    assert "as one ensemble" in capsys.readouterr().out
+    config, loaded = checkpointing.load_pretrained(str(tmp_path / "out"))
+    assert (
+        config.descriptor.members == 2 and config.descriptor.output_dim == 2 * TINY.descriptor.dim
+    )
+    assert dataclasses.replace(config.descriptor, members=1) == TINY.descriptor
+    net, single = Network(config), Network(TINY)
+    feat = np.random.default_rng(0).normal(size=(3, *TINY.feature_shape)).astype(np.float32)
+    feat[0, :2] = 0.0  # a few empty cells
+    joint = np.asarray(net.describe(loaded, feat))
+    heads = [np.asarray(single.describe(p, feat)) for p in (a, b)]
+    np.testing.assert_allclose(joint, np.concatenate(heads, -1) / np.sqrt(2), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(joint, axis=-1), 1.0, atol=1e-6)
+    # squared distances are the heads' mean
+    d2 = np.sum((joint[0] - joint[1]) ** 2)
+    np.testing.assert_allclose(d2, np.mean([np.sum((h[0] - h[1]) ** 2) for h in heads]), rtol=1e-5)
+    record = json.loads((tmp_path / "out" / checkpointing.CONFIG_FILE).read_text())["training"]
+    assert [p["best_step"] for p in record["stack"]["parents"]] == [1, 2]
+    with pytest.raises(ValueError, match="an ensemble already"):
+        soup_checkpoints(tmp_path / "x", [tmp_path / "out", tmp_path / "out"], stacked=True)
+    other = {**b, "encoder": Network(TINY).init(jax.random.key(3))["encoder"]}
+    checkpointing.export_pretrained(tmp_path / "o", TINY, other)
+    with pytest.raises(SystemExit, match="another 'encoder'"):
+        main([str(tmp_path / "x"), str(tmp_path / "a"), str(tmp_path / "o"), "--stack"])
+
+
+def test_an_ensemble_draws_each_member_apart_and_needs_one_member_at_least():
+    config = dataclasses.replace(TINY, descriptor=dataclasses.replace(TINY.descriptor, members=2))
+    params = Network(config).init(jax.random.key(0))["descriptor"]
+    assert set(params) == {"member0", "member1"}
+    first, second = (jax.tree.leaves(params[m]) for m in ("member0", "member1"))
+    assert any(not np.array_equal(x, y) for x, y in zip(first, second))
+    with pytest.raises(ValueError, match="members must be >= 1"):
+        dataclasses.replace(TINY.descriptor, members=0)

@@ -7,14 +7,19 @@ checkpoint and must be identical in all of them, so a head is never averaged acr
 
     python -m c2f_jax.training.soup OUT DIR_1 DIR_2 [...] [--networks descriptor]
     python -m c2f_jax.training.soup OUT BASE DONOR --graft   # BASE with DONOR's descriptor
+    python -m c2f_jax.training.soup OUT DIR_1 DIR_2 --stack  # both descriptors, concatenated
 
 ``--graft`` takes ``networks`` from the second checkpoint and the rest from the first, unaveraged:
-a head trained in one run on the encoder and the other heads of another.
+a head trained in one run on the encoder and the other heads of another. ``--stack`` keeps every
+checkpoint's descriptor as a member of one ensemble (``DescriptorConfig.members``): heads
+trained apart from different starts, which averaging would not keep, at the cost of one more
+head per member.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -57,10 +62,31 @@ def soup(params: Sequence[Params], networks: Sequence[str] = ("descriptor",)) ->
 
     Raises ``ValueError`` if a network is unknown or one not averaged differs between them.
     """
+    _check_shared(params, networks, "soup", "averaging")
+    return {**params[0], **{n: average_params([p[n] for p in params]) for n in networks}}
+
+
+def stack(params: Sequence[Params]) -> Params:
+    """``params[0]`` with the descriptor heads of all of ``params`` as the members
+    ``member0 ...`` of one ensemble (:class:`~c2f_jax.descriptor.Descriptor`, ``members``).
+
+    Raises ``ValueError`` if a network other than the descriptor differs between them.
+    """
+    _check_shared(params, ("descriptor",), "stack", "stacking")
+    return {
+        **params[0],
+        "descriptor": {f"member{i}": p["descriptor"] for i, p in enumerate(params)},
+    }
+
+
+def _check_shared(params: Sequence[Params], networks: Sequence[str], tool: str, verb: str) -> None:
+    """Raise ``ValueError`` unless every network but ``networks`` is identical in all ``params``."""
     first = params[0]
     unknown = sorted(set(networks) - set(first))
     if unknown:
-        raise ValueError(f"soup: unknown networks {unknown}; the checkpoints have {sorted(first)}")
+        raise ValueError(
+            f"{tool}: unknown networks {unknown}; the checkpoints have {sorted(first)}"
+        )
     for i, other in enumerate(params[1:], 1):
         for name in sorted(set(first) - set(networks)):
             same = jax.tree.structure(first[name]) == jax.tree.structure(other[name]) and all(
@@ -69,10 +95,9 @@ def soup(params: Sequence[Params], networks: Sequence[str] = ("descriptor",)) ->
             )
             if not same:
                 raise ValueError(
-                    f"soup: checkpoint {i} has another {name!r} than checkpoint 0; "
-                    f"averaging {list(networks)} is only meaningful on shared {name!r} weights"
+                    f"{tool}: checkpoint {i} has another {name!r} than checkpoint 0; "
+                    f"{verb} {list(networks)} is only meaningful on shared {name!r} weights"
                 )
-    return {**first, **{n: average_params([p[n] for p in params]) for n in networks}}
 
 
 def graft(base: Params, donor: Params, networks: Sequence[str] = ("descriptor",)) -> Params:
@@ -95,11 +120,15 @@ def soup_checkpoints(
     networks: Sequence[str] = ("descriptor",),
     labels: Sequence[str] | None = None,
     grafted: bool = False,
+    stacked: bool = False,
 ) -> Path:
     """Average ``networks`` of the exported ``directories`` (same model config) into ``out``, or,
-    if ``grafted``, take them from the second of two (:func:`graft`). ``labels`` (default: the
-    folders) name them in the exported training record. Refuses an ``out`` that already holds a
-    checkpoint."""
+    if ``grafted``, take them from the second of two (:func:`graft`), or, if ``stacked``, make
+    their descriptors one ensemble (:func:`stack`; ``members`` in the exported config).
+    ``labels`` (default: the folders) name them in the exported training record. Refuses an
+    ``out`` that already holds a checkpoint."""
+    if grafted and stacked:
+        raise ValueError("soup: graft or stack, not both")
     if len(directories) < 2 or (grafted and len(directories) != 2):
         raise ValueError(
             "soup: give a base and a donor checkpoint folder"
@@ -113,20 +142,31 @@ def soup_checkpoints(
     for d, (other, _) in zip(directories[1:], loaded[1:]):
         if other != config:
             raise ValueError(f"{Path(d) / CONFIG_FILE}: another model config than {directories[0]}")
+    if stacked and config.descriptor.members != 1:
+        raise ValueError(
+            f"{directories[0]}: its descriptor is an ensemble already; stack single heads"
+        )
     dtypes = {str(v.dtype) for v in np.load(Path(directories[0]) / PARAMS_FILE).values()}
     parents = [
         json.loads((Path(d) / CONFIG_FILE).read_text()).get("training", {}) for d in directories
     ]
     meta = {
         **parents[0],
-        ("graft" if grafted else "soup"): {
+        ("graft" if grafted else "stack" if stacked else "soup"): {
             "of": [str(d) for d in (labels or directories)],
             "networks": list(networks),
             "parents": [{k: v for k, v in m.items() if k != "config"} for m in parents],
         },
     }
     trees = [p for _, p in loaded]
-    merged = graft(trees[0], trees[1], networks) if grafted else soup(trees, networks)
+    if stacked:
+        merged = stack(trees)
+        members = dataclasses.replace(config.descriptor, members=len(trees))
+        config = dataclasses.replace(config, descriptor=members)
+    elif grafted:
+        merged = graft(trees[0], trees[1], networks)
+    else:
+        merged = soup(trees, networks)
     return export_pretrained(out, config, merged, meta, dtypes.pop() if len(dtypes) == 1 else None)
 
 
@@ -138,14 +178,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--graft", action="store_true", help="take the networks from the second checkpoint"
     )
+    parser.add_argument(
+        "--stack", action="store_true", help="concatenate the descriptors: an ensemble"
+    )
     args = parser.parse_args(argv)
     try:
         directories = [_resolve(c) for c in args.checkpoints]
-        path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints, args.graft)
+        path = soup_checkpoints(
+            args.out, directories, args.networks, args.checkpoints, args.graft, args.stack
+        )
     except (FileNotFoundError, FileExistsError, ValueError) as err:
         raise SystemExit(f"soup: {err}") from err
     nets = ", ".join(args.networks)
-    if args.graft:
+    if args.stack:
+        print(f"{path}: the descriptors of {len(directories)} checkpoints as one ensemble")
+    elif args.graft:
         print(f"{path}: {nets} of {args.checkpoints[1]} on {args.checkpoints[0]}")
     else:
         print(f"{path}: {nets} averaged over {len(directories)} checkpoints")
