@@ -205,6 +205,14 @@ def test_nan_loss_fails_loudly(tmp_path):
         )
 
 
+def _assert_descriptor_fresh(params, saved, seed):
+    """``params``: ``saved``'s encoder and overlap head, the descriptor of a fresh init."""
+    fresh = Network(TINY).init(jax.random.PRNGKey(seed))
+    jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
+    jax.tree.map(np.testing.assert_array_equal, params["overlap"], saved["overlap"])
+    jax.tree.map(np.testing.assert_array_equal, params["descriptor"], fresh["descriptor"])
+
+
 def test_init_from_weights_with_another_head_config(tmp_path):
     """A head whose config changed starts fresh when a stage retrains it; nothing else may differ."""
     other = TINY.replace(
@@ -214,11 +222,7 @@ def test_init_from_weights_with_another_head_config(tmp_path):
     checkpointing.export_pretrained(tmp_path / "other", other, saved, {})
     c = tiny_config.get_config()
     c.init_from, c.stages = str(tmp_path / "other"), "2"
-    params = loop.initial_params(c, TINY, Network(TINY))
-    fresh = Network(TINY).init(jax.random.PRNGKey(c.seed))
-    jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
-    jax.tree.map(np.testing.assert_array_equal, params["overlap"], saved["overlap"])
-    jax.tree.map(np.testing.assert_array_equal, params["descriptor"], fresh["descriptor"])
+    _assert_descriptor_fresh(loop.initial_params(c, TINY, Network(TINY)), saved, c.seed)
     c.stages = "1,3"
     with pytest.raises(checkpointing.CheckpointMismatchError, match="descriptor"):
         loop.initial_params(c, TINY, Network(TINY))
@@ -253,11 +257,7 @@ def test_init_fresh_restarts_a_named_head(tmp_path):
     checkpointing.export_pretrained(tmp_path / "plain", TINY, saved, {})
     c = tiny_config.get_config()
     c.init_from, c.stages, c.init_fresh = str(tmp_path / "plain"), "2", "descriptor"
-    params = loop.initial_params(c, TINY, Network(TINY))
-    fresh = Network(TINY).init(jax.random.PRNGKey(c.seed))
-    jax.tree.map(np.testing.assert_array_equal, params["descriptor"], fresh["descriptor"])
-    jax.tree.map(np.testing.assert_array_equal, params["encoder"], saved["encoder"])
-    jax.tree.map(np.testing.assert_array_equal, params["overlap"], saved["overlap"])
+    _assert_descriptor_fresh(loop.initial_params(c, TINY, Network(TINY)), saved, c.seed)
     c.init_fresh = "overlap"
     with pytest.raises(checkpointing.CheckpointMismatchError, match="fresh overlap"):
         loop.initial_params(c, TINY, Network(TINY))
