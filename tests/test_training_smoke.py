@@ -115,6 +115,20 @@ def test_stage2_can_train_the_encoder_and_stage3_refits_the_head(tmp_path, in_ba
     )
 
 
+def test_an_ensemble_descriptor_trains_and_its_head_refits(tmp_path):
+    """Stages 2 and 3 with ``members=2``: both heads train, the export is the ensemble's."""
+    c = _tiny(tmp_path)
+    c.stages, c.model_changes, c.stage3.val_pairs = "2,3", "descriptor.members=2", 8
+    loop.train_and_evaluate(c, tmp_path / "run")
+    config, exported = checkpointing.load_pretrained(str(tmp_path / "export"))
+    assert config.descriptor.members == 2
+    ensemble = Network(config)
+    init = ensemble.init(jax.random.PRNGKey(c.seed))
+    for member in ("member0", "member1"):
+        assert _changed(exported["descriptor"][member], init["descriptor"][member])
+    assert _changed(exported["overlap"], init["overlap"])
+
+
 def test_stage2_with_turned_queries_validates_both_selections(tmp_path):
     """``stage2.query_turns = 4``: the queries' turned views are cached, the step trains on
     them, and validation logs the turned selection's Recall@1 and the plain one's."""
