@@ -196,7 +196,7 @@ class Descriptor(nn.Module):
         if cfg.members > 1:
             single = dataclasses.replace(cfg, members=1)
             heads = [Descriptor(single, name=f"member{i}")(feat, mask) for i in range(cfg.members)]
-            return jnp.concatenate(heads, axis=-1) / jnp.sqrt(float(cfg.members))
+            return jnp.concatenate(heads, axis=-1) / math.sqrt(cfg.members)
         b, t, h, w, c = feat.shape
         m = mask.reshape(b, t * h * w).astype(feat.dtype)
         f = feat.reshape(b, t, h * w, c)

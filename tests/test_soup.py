@@ -128,6 +128,10 @@ def test_stack_makes_an_ensemble_whose_descriptor_concatenates_the_heads(tmp_pat
     np.testing.assert_allclose(d2, np.mean([np.sum((h[0] - h[1]) ** 2) for h in heads]), rtol=1e-5)
     record = json.loads((tmp_path / "out" / checkpointing.CONFIG_FILE).read_text())["training"]
     assert [p["best_step"] for p in record["stack"]["parents"]] == [1, 2]
+    with pytest.raises(ValueError, match="descriptors only"):
+        soup_checkpoints(
+            tmp_path / "x", [tmp_path / "a", tmp_path / "b"], ("overlap",), stacked=True
+        )
     with pytest.raises(ValueError, match="an ensemble already"):
         soup_checkpoints(tmp_path / "x", [tmp_path / "out", tmp_path / "out"], stacked=True)
     other = {**b, "encoder": Network(TINY).init(jax.random.key(3))["encoder"]}

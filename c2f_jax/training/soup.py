@@ -129,6 +129,10 @@ def soup_checkpoints(
     ``out`` that already holds a checkpoint."""
     if grafted and stacked:
         raise ValueError("soup: graft or stack, not both")
+    if stacked and tuple(networks) != ("descriptor",):
+        raise ValueError(
+            f"soup: --stack makes an ensemble of descriptors only, not {list(networks)}"
+        )
     if len(directories) < 2 or (grafted and len(directories) != 2):
         raise ValueError(
             "soup: give a base and a donor checkpoint folder"
