@@ -130,10 +130,10 @@ def test_stack_makes_an_ensemble_whose_descriptor_concatenates_the_heads(tmp_pat
     assert [p["best_step"] for p in record["stack"]["parents"]] == [1, 2]
     with pytest.raises(ValueError, match="descriptors only"):
         soup_checkpoints(
-            tmp_path / "x", [tmp_path / "a", tmp_path / "b"], ("overlap",), stacked=True
+            tmp_path / "x", [tmp_path / "a", tmp_path / "b"], ("overlap",), mode="stack"
         )
     with pytest.raises(ValueError, match="an ensemble already"):
-        soup_checkpoints(tmp_path / "x", [tmp_path / "out", tmp_path / "out"], stacked=True)
+        soup_checkpoints(tmp_path / "x", [tmp_path / "out", tmp_path / "out"], mode="stack")
     other = {**b, "encoder": Network(TINY).init(jax.random.key(3))["encoder"]}
     checkpointing.export_pretrained(tmp_path / "o", TINY, other)
     with pytest.raises(SystemExit, match="another 'encoder'"):

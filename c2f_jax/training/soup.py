@@ -114,21 +114,24 @@ def graft(base: Params, donor: Params, networks: Sequence[str] = ("descriptor",)
     return {**base, **{n: donor[n] for n in networks}}
 
 
+MODES = ("soup", "graft", "stack")
+
+
 def soup_checkpoints(
     out: str | Path,
     directories: Sequence[str | Path],
     networks: Sequence[str] = ("descriptor",),
     labels: Sequence[str] | None = None,
-    grafted: bool = False,
-    stacked: bool = False,
+    mode: str = "soup",
 ) -> Path:
-    """Average ``networks`` of the exported ``directories`` (same model config) into ``out``, or,
-    if ``grafted``, take them from the second of two (:func:`graft`), or, if ``stacked``, make
-    their descriptors one ensemble (:func:`stack`; ``members`` in the exported config).
-    ``labels`` (default: the folders) name them in the exported training record. Refuses an
-    ``out`` that already holds a checkpoint."""
-    if grafted and stacked:
-        raise ValueError("soup: graft or stack, not both")
+    """Average ``networks`` of the exported ``directories`` (same model config) into ``out``
+    (``mode="soup"``), take them from the second of two (``"graft"``, :func:`graft`), or make
+    their descriptors one ensemble (``"stack"``, :func:`stack`; ``members`` in the exported
+    config). ``labels`` (default: the folders) name them in the exported training record.
+    Refuses an ``out`` that already holds a checkpoint."""
+    if mode not in MODES:
+        raise ValueError(f"soup: mode must be one of {MODES}, got {mode!r}")
+    grafted, stacked = mode == "graft", mode == "stack"
     if stacked and tuple(networks) != ("descriptor",):
         raise ValueError(
             f"soup: --stack makes an ensemble of descriptors only, not {list(networks)}"
@@ -156,7 +159,7 @@ def soup_checkpoints(
     ]
     meta = {
         **parents[0],
-        ("graft" if grafted else "stack" if stacked else "soup"): {
+        mode: {
             "of": [str(d) for d in (labels or directories)],
             "networks": list(networks),
             "parents": [{k: v for k, v in m.items() if k != "config"} for m in parents],
@@ -179,24 +182,32 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("out", help="folder to write params.npz + model_config.json to")
     parser.add_argument("checkpoints", nargs="+", help="exported folders (or shipped names)")
     parser.add_argument("--networks", nargs="+", default=["descriptor"])
-    parser.add_argument(
-        "--graft", action="store_true", help="take the networks from the second checkpoint"
+    how = parser.add_mutually_exclusive_group()
+    how.add_argument(
+        "--graft",
+        dest="mode",
+        action="store_const",
+        const="graft",
+        default="soup",
+        help="take the networks from the second checkpoint",
     )
-    parser.add_argument(
-        "--stack", action="store_true", help="concatenate the descriptors: an ensemble"
+    how.add_argument(
+        "--stack",
+        dest="mode",
+        action="store_const",
+        const="stack",
+        help="concatenate the descriptors: an ensemble",
     )
     args = parser.parse_args(argv)
     try:
         directories = [_resolve(c) for c in args.checkpoints]
-        path = soup_checkpoints(
-            args.out, directories, args.networks, args.checkpoints, args.graft, args.stack
-        )
+        path = soup_checkpoints(args.out, directories, args.networks, args.checkpoints, args.mode)
     except (FileNotFoundError, FileExistsError, ValueError) as err:
         raise SystemExit(f"soup: {err}") from err
     nets = ", ".join(args.networks)
-    if args.stack:
+    if args.mode == "stack":
         print(f"{path}: the descriptors of {len(directories)} checkpoints as one ensemble")
-    elif args.graft:
+    elif args.mode == "graft":
         print(f"{path}: {nets} of {args.checkpoints[1]} on {args.checkpoints[0]}")
     else:
         print(f"{path}: {nets} averaged over {len(directories)} checkpoints")
