@@ -21,6 +21,9 @@ the views it drops). In a run made with ``--verify-shifts=8`` view 6 is that vie
 
     python bench/tie_break_grid.py .cache/recall_split/runs/07 --weights 5 --drop-views 6
 
+``--descriptor-weights`` ranks by tau minus that weight x each candidate's stored descriptor
+distance (the selection's, over its turned views), the descriptor fused into the ranking.
+
 Prints, per margin and weight, the queries ranked right (summed over the runs) and the mean
 Recall@1 (%). A run whose selection was re-ranked with Scan Context (``select_context_extra``)
 is read at the candidates it verified. The tool ranks the verified candidates only: a run's
@@ -132,7 +135,9 @@ def run_arrays(
     from revisit_kinds import verified_columns
 
     with np.load(folder / "rankings.npz") as f:
-        queries, cands, taus, ranking = (f[n] for n in ("queries", "candidates", "taus", "ranking"))
+        queries, cands, taus, ranking, descriptor = (
+            f[n] for n in ("queries", "candidates", "taus", "ranking", "distances")
+        )
         stored_context, views = f.get("context_distances"), f.get("view_taus")
     positions = np.asarray(sequence.positions_2d)
     keep = metrics.revisits(positions, saved["exclude"], saved["radius"])[queries]
@@ -145,6 +150,7 @@ def run_arrays(
         return np.where(mask, np.take_along_axis(array[keep], at, axis=1), fill)
 
     queries, cands, taus = queries[keep], verified(cands, -1), verified(taus, np.nan)
+    descriptor = verified(descriptor, np.nan)
     views = None if views is None else verified(views, np.nan)
     if stored_context is not None:
         distances = verified(stored_context, np.nan)
@@ -162,6 +168,7 @@ def run_arrays(
     right = metrics.match_correct(positions, queries, cands, saved["radius"])
     return dict(
         right=right, queries=queries, cands=cands, taus=taus, context=distances,
+        descriptor=descriptor,
         offsets=offsets, peaks=peaks, stored=stored, saved=saved, views=views,
         own_views=tuple(yaws) == tuple(own),
     )  # fmt: skip
@@ -201,25 +208,30 @@ def without_views(run: dict, drop) -> dict:
     return {**run, "taus": best, "own_views": False}
 
 
-def scores(run: dict, context_weight: float | None = None) -> np.ndarray:
+def scores(
+    run: dict, context_weight: float | None = None, descriptor_weight: float = 0.0
+) -> np.ndarray:
     """``[Q, K]`` what ranks: tau minus ``context_weight`` (default: the run's) x the Scan
-    Context distance."""
+    Context distance, minus ``descriptor_weight`` x the descriptor distance."""
     weight = run["saved"].get("context_weight", 0.0) if context_weight is None else context_weight
-    return run["taus"] - weight * run["context"] if weight else run["taus"]
+    out = run["taus"] - weight * run["context"] if weight else run["taus"]
+    return out - descriptor_weight * run["descriptor"] if descriptor_weight else out
 
 
 def grid(
-    runs: list[dict], margins, weights, context_weights=(None,)
-) -> dict[tuple[float, float, float | None], int]:
-    """Queries ranked right, summed over ``runs``, per ``(margin, weight, context weight)`` (the
-    runs' own ``tie_radius``; context weight ``None``: each run's own)."""
+    runs: list[dict], margins, weights, context_weights=(None,), descriptor_weights=(0.0,)
+) -> dict[tuple[float, float, float | None, float], int]:
+    """Queries ranked right, summed over ``runs``, per ``(margin, weight, context weight,
+    descriptor weight)`` (the runs' own ``tie_radius``; context weight ``None``: each run's
+    own)."""
     out = {}
-    for margin, weight, fused in itertools.product(margins, weights, context_weights):
-        key = (margin, weight, fused)
+    settings = itertools.product(margins, weights, context_weights, descriptor_weights)
+    for margin, weight, fused, by_descriptor in settings:
+        key = (margin, weight, fused, by_descriptor)
         out[key] = 0
         for run in runs:
             radius = run["saved"]["tie_radius"]
-            taus = scores(run, fused)
+            taus = scores(run, fused, by_descriptor)
             first = choices(taus, run["offsets"], run["peaks"], margin, radius, weight)
             out[key] += int(run["right"][np.arange(len(first)), first].sum())
     return out
@@ -261,6 +273,13 @@ def main() -> None:
         help="rank each candidate by its best tau without these verified views (0-based, the "
         "order of view_taus: the quarter turns, shifts, verify_shifts, oblique)",
     )
+    parser.add_argument(
+        "--descriptor-weights",
+        nargs="+",
+        type=float,
+        default=[0.0],
+        help="also grid ranking by tau minus this x the stored descriptor distance",
+    )
     args = parser.parse_args()
     fused = args.context_weights is not None
     runs = []
@@ -290,16 +309,17 @@ def main() -> None:
         )
     total = sum(len(r["taus"]) for r in runs)
     context_weights = args.context_weights if fused else [None]
-    counts = grid(runs, args.margins, args.weights, context_weights)
-    for c in context_weights:
+    counts = grid(runs, args.margins, args.weights, context_weights, args.descriptor_weights)
+    for c, d in itertools.product(context_weights, args.descriptor_weights):
         own = "each run's own" if c is None else f"{c:g}"
         print(f"\nqueries ranked right of {total} (Recall@1 %), margin x peak weight, "
-              f"context weight {own}")  # fmt: skip
+              f"context weight {own}, descriptor weight {d:g}")  # fmt: skip
         print("| margin | " + " | ".join(f"weight {w:g}" for w in args.weights) + " |")
         print("|---" * (len(args.weights) + 1) + "|")
         for m in args.margins:
             cells = [
-                f"{counts[m, w, c]} ({100 * counts[m, w, c] / total:.1f})" for w in args.weights
+                f"{counts[m, w, c, d]} ({100 * counts[m, w, c, d] / total:.1f})"
+                for w in args.weights
             ]
             print(f"| {m:g} | " + " | ".join(cells) + " |")
 

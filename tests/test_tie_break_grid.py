@@ -55,7 +55,7 @@ def test_the_runs_own_setting_gives_back_its_choices(toy_run):
     own = (saved["tie_margin"], saved["tie_peak_weight"])
     counts = tie_break_grid.grid([run], [own[0], 0.0], [own[1]])
     right = run["right"][np.arange(len(run["stored"])), run["stored"]].sum()
-    assert counts[(*own, None)] == right
+    assert counts[(*own, None, 0.0)] == right
 
 
 def test_context_distances_are_the_recognizers(toy_run):
@@ -77,6 +77,14 @@ def test_margin_zero_ranks_by_tau_alone(toy_run):
     run, _, _ = toy_run
     first = tie_break_grid.choices(run["taus"], run["offsets"], run["peaks"], 0.0, 10.0, 5.0)
     np.testing.assert_array_equal(first, np.nanargmax(run["taus"], axis=1))
+
+
+def test_a_heavy_descriptor_weight_ranks_by_descriptor_distance(toy_run):
+    run, _, _ = toy_run
+    scores = tie_break_grid.scores(run, 0.0, 1e6)
+    first = tie_break_grid.choices(scores, run["offsets"], run["peaks"], 0.0, 10.0, 5.0)
+    np.testing.assert_array_equal(first, np.nanargmin(run["descriptor"], axis=1))
+    assert np.any(first != np.nanargmax(run["taus"], axis=1))
 
 
 def _toy_view_run(out, seq, verify_shifts):
