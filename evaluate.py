@@ -179,6 +179,13 @@ flags.DEFINE_integer(
     "Steps of --nearest_scans at most, each from the last one's match while it is still farther "
     "than --nearest_beyond; 1: one step. Default: RecognizerConfig's (12).",
 )
+flags.DEFINE_float(
+    "aligned_weight",
+    None,
+    "cf: each verified candidate's overlap score becomes (1 - w) tau + w tau_aligned, tau_aligned "
+    "the score of the query voxelized from the candidate's sensor as structure alignment places "
+    "it; 0: off (the paper). Default: RecognizerConfig's (0).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

@@ -100,6 +100,8 @@ TURN_OPTIONS = {
     "the database scans this many indices around it (0: off)",
     "nearest_beyond": "metres for --nearest-scans",
     "nearest_steps": "steps of --nearest-scans at most, each from the last one's match (1: one)",
+    "aligned_weight": "blend each verified tau with the tau of the query voxelized from the "
+    "candidate's aligned pose: (1 - w) tau + w tau_aligned (0: off, the paper)",
 }
 
 

@@ -188,6 +188,18 @@ def shift_metres(shift: np.ndarray, voxel: VoxelConfig, size: int) -> np.ndarray
     return np.asarray(shift) * cell
 
 
+def moves_onto(headings: np.ndarray, translations: np.ndarray) -> np.ndarray:
+    """``[M]`` headings (degrees, counter-clockwise) and ``[M, 2]`` translations (metres) of a
+    query's sensor in other scans' frames -> ``[M, 3]`` sensor moves
+    (:func:`~c2f_jax.voxelize.voxelize_shifted` offsets) that show the query's points from each
+    of those scans' sensors: ``Rz(heading) p + translation``."""
+    yaw = np.radians(np.asarray(headings, np.float64))
+    t = np.asarray(translations, np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    back = -np.stack([c * t[:, 0] + s * t[:, 1], c * t[:, 1] - s * t[:, 0]], axis=-1)
+    return np.concatenate([back, -yaw[:, None]], axis=-1).astype(np.float32)
+
+
 def offset_metres(shift: np.ndarray, voxel: VoxelConfig, size: int) -> np.ndarray:
     """``[M, 2]`` cell shifts of :func:`phase_offsets` on ``size``-cell images -> ``[M]`` m."""
     return np.linalg.norm(shift_metres(shift, voxel, size), axis=-1)

@@ -70,7 +70,8 @@ class EvalConfig:
     ``pose_yaws``: degrees searched about the match's heading for its relative pose;
     ``nearest_scans`` / ``nearest_beyond``: a match farther than that many metres replaced by
     the nearest of the database scans that many indices around it, ``nearest_steps`` times at
-    most (0: off; see
+    most (0: off); ``aligned_weight``: each verified tau blended with the tau of the query
+    voxelized from the candidate's aligned pose (0: off; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -110,6 +111,7 @@ class EvalConfig:
     nearest_scans: int = RecognizerConfig.nearest_scans
     nearest_beyond: float = RecognizerConfig.nearest_beyond
     nearest_steps: int = RecognizerConfig.nearest_steps
+    aligned_weight: float = RecognizerConfig.aligned_weight
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -482,6 +484,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         nearest_scans=config.nearest_scans,
         nearest_beyond=config.nearest_beyond,
         nearest_steps=config.nearest_steps,
+        aligned_weight=config.aligned_weight,
     )
 
 

@@ -394,6 +394,8 @@ class PlaceRecognizer:
         probed = self._with_probe(views, extra[self._probe_rows], keys, timings)
         if spectra is not None:
             probed["structure_views"] = spectra
+        if self.config.aligned_weight:
+            probed["scan"] = _points_of(scan)
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
 
@@ -510,6 +512,9 @@ class PlaceRecognizer:
         else:
             pool_views = self._verify(feat, pool, len(pool), timings)
         pool_taus, pool_headings = self._best_view(pool_views)
+        if cfg.aligned_weight:
+            aligned = self._verify_aligned(keys, pool, timings)
+            pool_taus = (1 - cfg.aligned_weight) * pool_taus + cfg.aligned_weight * aligned
         if cfg.uses_context:
             refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
             pool_headings = np.where(pool >= 0, refined, np.nan)
@@ -522,7 +527,7 @@ class PlaceRecognizer:
             distances, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
             distances[at], shifts[at] = pool_context[: cfg.k], pool_shifts[: cfg.k]
             pool_taus = pool_taus - cfg.context_weight * pool_context
-        if cfg.aligns:
+        if cfg.aligns and cfg.tie_margin > 0:
             order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
         else:
             order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")
@@ -561,6 +566,38 @@ class PlaceRecognizer:
         return alignment.tie_break(
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
+
+    def _verify_aligned(self, keys, pool: np.ndarray, timings) -> np.ndarray:
+        """``[P]`` tau of each database row of ``pool`` (``-1`` -> ``nan``) against the query
+        (``keys["scan"]``) voxelized from that row's sensor, as the best structure view's phase
+        correlation places it (:func:`~c2f_jax.alignment.moves_onto`); one voxelization and one
+        encoder pass of ``P`` views, padded to ``len(pool)`` (one compiled shape)."""
+        rows = np.flatnonzero(pool >= 0)
+        if not len(rows):
+            return np.full(len(pool), np.nan)
+        view, shift, _, fraction = self._align(
+            keys["structure_views"], pool[rows], timings, most=len(pool)
+        )
+        size = self._store.data["structure"].shape[-2]
+        translations = alignment.shift_metres(shift + fraction, self.model_config.voxel, size)
+        moves = np.zeros((len(pool), 3), np.float32)
+        moves[rows] = alignment.moves_onto(self._structure_headings[view], translations)
+        points, source = keys["scan"]
+        voxel = self.model_config.voxel
+        bevs = _timed(timings, "voxelize", voxelize_scan_shifted, points, moves, voxel, source)
+        feats = _timed(timings, "encode", self.network.encode, self.params, bevs)
+        pairs = np.arange(len(pool), dtype=np.int32)[:, None]
+        verified = _timed(
+            timings,
+            "verify",
+            self._kernels.verify_pairs_at,
+            self.params,
+            feats,
+            self._store.data["entry"],
+            jnp.asarray(pool, np.int32),
+            jnp.asarray(pairs),
+        )
+        return np.asarray(verified, np.float64)[:, 0]
 
     def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align", most: int = 0):
         """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure views against the

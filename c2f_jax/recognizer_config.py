@@ -131,6 +131,15 @@ class RecognizerConfig:
     longer than ``nearest_beyond``: a walk along the database's drive towards the query. Costs,
     for those queries only, the FFTs of ``2 nearest_scans`` more structure images against the
     pose views per step.
+    ``aligned_weight`` (``cf``; default 0: off, the paper): each verified candidate's tau
+    becomes ``(1 - w) tau + w tau_aligned``, where ``tau_aligned`` is the overlap head's tau of
+    the query voxelized from that candidate's sensor, as the phase correlation of their
+    structure images places it (the heading of the structure view peaking highest, the
+    translation of its peak): a place seen again a few metres off scores as from its own
+    viewpoint, a look-alike street, whose alignment is wrong, gains little or loses. The
+    blend then ranks, is fused with Scan Context, tie-broken and accepted as tau is, and is the
+    result's ``taus``. It keeps the structure images (as the tie-break does) and costs, per
+    query, one voxelization, encoder pass and pair verification per verified candidate.
     """
 
     mode: str = "cf"
@@ -163,6 +172,7 @@ class RecognizerConfig:
     nearest_scans: int = 5
     nearest_beyond: float = 7.5
     nearest_steps: int = 12
+    aligned_weight: float = 0.0
 
     def __post_init__(self):
         for name, unit in NUMBER_LISTS:
@@ -215,6 +225,11 @@ class RecognizerConfig:
                 f"nearest_scans and nearest_beyond must be >= 0 and nearest_steps >= 1, got "
                 f"{self.nearest_scans}, {self.nearest_beyond}, {self.nearest_steps}"
             )
+        if not 0 <= self.aligned_weight <= 1 or (self.aligned_weight and self.mode != "cf"):
+            raise ValueError(
+                f"aligned_weight must be in [0, 1] and needs mode 'cf', got "
+                f"{self.aligned_weight} in mode {self.mode!r}"
+            )
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 
@@ -225,8 +240,9 @@ class RecognizerConfig:
 
     @property
     def aligns(self) -> bool:
-        """Whether near ties are broken by structure alignment (``cf`` with ``tie_margin > 0``)."""
-        return self.mode == "cf" and self.tie_margin > 0
+        """Whether scans keep structure images: to break near ties (``cf`` with ``tie_margin >
+        0``) or to re-verify the candidates aligned (``aligned_weight > 0``)."""
+        return self.mode == "cf" and (self.tie_margin > 0 or self.aligned_weight > 0)
 
     @property
     def fuses_context(self) -> bool:

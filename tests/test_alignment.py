@@ -13,7 +13,7 @@ from c2f_jax import alignment, metrics
 from c2f_jax.config import get_config
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 from c2f_jax.training.synthetic import SyntheticSequence
-from c2f_jax.voxelize import voxelize_numpy, voxelize_scan_shifted
+from c2f_jax.voxelize import moved_points, voxelize_numpy, voxelize_scan_shifted
 
 SMALL = get_config("small")
 
@@ -60,6 +60,25 @@ def test_structure_images_of_moved_points_equal_those_of_the_moved_bevs(seed, na
     images = np.asarray(alignment.scan_structure_images(points, moves, voxel))
     assert images.dtype == bool and expected.any()
     np.testing.assert_array_equal(images, expected)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(-180, 180),
+    st.tuples(st.floats(-30, 30), st.floats(-30, 30)),
+)
+def test_moves_onto_show_the_points_from_the_other_sensor(seed, heading, translation):
+    """The sensor moves of a heading and translation (the query's sensor in another scan's
+    frame) put the query's points where that scan's sensor sees them: ``Rz(h) p + t``."""
+    points = np.random.default_rng(seed).uniform(-50, 50, (200, 3)).astype(np.float32)
+    move = alignment.moves_onto(np.array([heading]), np.array([translation]))
+    assert move.shape == (1, 3) and move.dtype == np.float32
+    moved = np.asarray(moved_points(jnp.asarray(points), jnp.asarray(move[0])))
+    a = np.radians(heading)
+    turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    np.testing.assert_allclose(moved[:, :2], points[:, :2] @ turn.T + translation, atol=1e-3)
+    np.testing.assert_array_equal(moved[:, 2], points[:, 2])
 
 
 def test_structure_images_name_the_scan_with_a_bad_shape():

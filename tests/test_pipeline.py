@@ -203,6 +203,10 @@ def test_bad_config():
         RecognizerConfig(nearest_steps=0)
     with pytest.raises(ValueError, match="nearest_scans and nearest_beyond must be >= 0"):
         RecognizerConfig(nearest_beyond=-1.0)
+    with pytest.raises(ValueError, match="aligned_weight must be in"):
+        RecognizerConfig(aligned_weight=1.5)
+    with pytest.raises(ValueError, match="needs mode 'cf', got 0.5 in mode 'ad'"):
+        RecognizerConfig(mode="ad", aligned_weight=0.5)
 
 
 @pytest.mark.parametrize(
@@ -855,3 +859,29 @@ def test_nearest_steps_walk_a_far_match_along_the_drive_to_the_nearest_scan():
         assert matches[12] == database[-1]
         short += matches[1] != database[-1]
     assert short >= 1
+
+
+def test_aligned_weight_blends_each_tau_with_the_tau_of_the_aligned_query():
+    """The candidates are those of tau alone; each verified tau is ``(1 - w) tau + w
+    tau_aligned``, and the query that is database scan 3 aligns with scan 3 as it is: its
+    aligned tau is scan 3's tau against itself."""
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    base = RecognizerConfig(
+        mode="cf", k=6, num_ranked=6, exclude=0, shifts=(), oblique=(), threshold=-1.0
+    )
+    got = {}
+    for weight in (0.0, 0.3, 1.0):
+        rec = PlaceRecognizer(net, params, dataclasses.replace(base, aligned_weight=weight))
+        for cloud in clouds:
+            rec.add(cloud)
+        got[weight] = rec.query(clouds[3])
+    for weight in (0.3, 1.0):
+        np.testing.assert_array_equal(got[weight].candidates, got[0.0].candidates)
+    blend = 0.7 * got[0.0].taus + 0.3 * got[1.0].taus
+    np.testing.assert_allclose(got[0.3].taus, blend, atol=1e-5)
+    assert not np.allclose(got[1.0].taus, got[0.0].taus, atol=1e-3)
+    feat = rec.embed(clouds[3])[0][:1]
+    itself = float(net.verify(params, feat[0], feat)[0][0])
+    at = int(np.flatnonzero(got[1.0].candidates == 3)[0])
+    np.testing.assert_allclose(got[1.0].taus[at], itself, atol=1e-5)
