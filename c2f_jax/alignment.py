@@ -171,6 +171,15 @@ def phase_peaks(
 
 
 @jax.jit
+def paired_peaks(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(shift [M, 2] cells, peak [M], fraction [M, 2])`` of :func:`phase_peaks` of each
+    query view ``spectra[m]`` against its own candidate ``packed[m]`` only (``M`` pairs, not
+    ``M x M``)."""
+    _, shift, peak, fraction = jax.vmap(lambda s, p: phase_peaks(s[None], p[None]))(spectra, packed)
+    return shift[:, 0], peak[:, 0], fraction[:, 0]
+
+
+@jax.jit
 def phase_offsets(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(shift [M, 2] cells, peak [M])`` of :func:`phase_peaks`: the translation of the
     sharpest phase-correlation peak over the query's views, and that peak."""

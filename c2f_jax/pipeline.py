@@ -395,7 +395,7 @@ class PlaceRecognizer:
         if spectra is not None:
             probed["structure_views"] = spectra
         if self.config.aligned_weight:
-            probed["scan"] = _points_of(scan)
+            probed["scan"] = scan
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
 
@@ -512,12 +512,12 @@ class PlaceRecognizer:
         else:
             pool_views = self._verify(feat, pool, len(pool), timings)
         pool_taus, pool_headings = self._best_view(pool_views)
-        if cfg.aligned_weight:
-            aligned = self._verify_aligned(keys, pool, timings)
-            pool_taus = (1 - cfg.aligned_weight) * pool_taus + cfg.aligned_weight * aligned
         if cfg.uses_context:
             refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
             pool_headings = np.where(pool >= 0, refined, np.nan)
+        if cfg.aligned_weight:
+            aligned = self._verify_aligned(keys, pool, curves, timings)
+            pool_taus = (1 - cfg.aligned_weight) * pool_taus + cfg.aligned_weight * aligned
         taus = np.full(len(idx), np.nan)
         taus[at] = pool_taus[: cfg.k]
         view_taus = np.full((len(idx), pool_views.shape[1]), np.nan)
@@ -567,23 +567,40 @@ class PlaceRecognizer:
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
 
-    def _verify_aligned(self, keys, pool: np.ndarray, timings) -> np.ndarray:
+    def _verify_aligned(self, keys, pool: np.ndarray, curves, timings) -> np.ndarray:
         """``[P]`` tau of each database row of ``pool`` (``-1`` -> ``nan``) against the query
-        (``keys["scan"]``) voxelized from that row's sensor, as the best structure view's phase
-        correlation places it (:func:`~c2f_jax.alignment.moves_onto`); one voxelization and one
-        encoder pass of ``P`` views, padded to ``len(pool)`` (one compiled shape)."""
+        (``keys["scan"]``) voxelized from that row's sensor (:func:`~c2f_jax.alignment.
+        moves_onto`): the heading of the structure view whose phase correlation peaks highest,
+        refined to Scan Context's within its 15 degrees when ``curves`` ``[P, S]`` (the Scan
+        Context distances by column shift) are given, and the translation of the correlation
+        peak of the query's structure turned by that heading; one voxelization and one encoder
+        pass of ``P`` views (one compiled shape)."""
         rows = np.flatnonzero(pool >= 0)
         if not len(rows):
             return np.full(len(pool), np.nan)
         view, shift, _, fraction = self._align(
             keys["structure_views"], pool[rows], timings, most=len(pool)
         )
-        size = self._store.data["structure"].shape[-2]
-        translations = alignment.shift_metres(shift + fraction, self.model_config.voxel, size)
-        moves = np.zeros((len(pool), 3), np.float32)
-        moves[rows] = alignment.moves_onto(self._structure_headings[view], translations)
-        points, source = keys["scan"]
+        headings = np.zeros(len(pool))
+        headings[rows] = self._structure_headings[view]
         voxel = self.model_config.voxel
+        structures = self._store.data["structure"]
+        size = structures.shape[-2]
+        if curves is not None:
+            near = scan_context.heading_near(
+                np.nan_to_num(curves[rows], nan=1.0), headings[rows], 7.5
+            )
+            headings[rows] = near
+            turned = _turns_by(-headings)
+            images = self._structure_images(keys["scan"], turned, timings, "align")
+            spectra = _timed(timings, "align", alignment.view_spectra, images)
+            packed = jnp.take(structures, np.maximum(pool, 0), axis=0)
+            shift, _, fraction = _timed(timings, "align", alignment.paired_peaks, spectra, packed)
+            shift, fraction = np.asarray(shift)[rows], np.asarray(fraction)[rows]
+        translations = alignment.shift_metres(shift + fraction, voxel, size)
+        moves = np.zeros((len(pool), 3), np.float32)
+        moves[rows] = alignment.moves_onto(headings[rows], translations)
+        points, source = _points_of(keys["scan"])
         bevs = _timed(timings, "voxelize", voxelize_scan_shifted, points, moves, voxel, source)
         feats = _timed(timings, "encode", self.network.encode, self.params, bevs)
         pairs = np.arange(len(pool), dtype=np.int32)[:, None]

@@ -238,3 +238,23 @@ def test_a_rows_phase_peak_does_not_depend_on_the_rows_aligned_beside_it(seed, c
         alone = alignment.phase_peaks(spectra, packed[views + row : views + row + 1])
         for part, single in zip(together, alone):
             np.testing.assert_array_equal(np.asarray(part)[row], np.asarray(single)[0])
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 4))
+def test_paired_peaks_are_the_diagonal_of_every_view_against_every_row(seed, count):
+    """Each query view correlated with its own row alone gives what the all-pairs correlation
+    of that view alone with that row gives."""
+    rng = np.random.default_rng(seed)
+    images = rng.random((2 * count, 32, 32)) < 0.1
+    spectra = alignment.view_spectra(jnp.asarray(images[:count]))
+    packed = alignment.pack(jnp.asarray(images[count:]))
+    shift, peak, fraction = alignment.paired_peaks(spectra, packed)
+    assert shift.shape == (count, 2) and peak.shape == (count,)
+    for m in range(count):
+        _, want_shift, want_peak, want_fraction = alignment.phase_peaks(
+            spectra[m : m + 1], packed[m : m + 1]
+        )
+        np.testing.assert_array_equal(np.asarray(shift)[m], np.asarray(want_shift)[0])
+        np.testing.assert_allclose(np.asarray(peak)[m], np.asarray(want_peak)[0], rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(fraction)[m], np.asarray(want_fraction)[0], atol=1e-5)

@@ -861,14 +861,23 @@ def test_nearest_steps_walk_a_far_match_along_the_drive_to_the_nearest_scan():
     assert short >= 1
 
 
-def test_aligned_weight_blends_each_tau_with_the_tau_of_the_aligned_query():
+@pytest.mark.parametrize("context_weight", [0.0, 0.7])
+def test_aligned_weight_blends_each_tau_with_the_tau_of_the_aligned_query(context_weight):
     """The candidates are those of tau alone; each verified tau is ``(1 - w) tau + w
     tau_aligned``, and the query that is database scan 3 aligns with scan 3 as it is: its
-    aligned tau is scan 3's tau against itself."""
+    aligned tau is scan 3's tau against itself (the heading from the structure views alone,
+    and refined by Scan Context)."""
     net, params = tiny_network()
     clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
     base = RecognizerConfig(
-        mode="cf", k=6, num_ranked=6, exclude=0, shifts=(), oblique=(), threshold=-1.0
+        mode="cf",
+        k=6,
+        num_ranked=6,
+        exclude=0,
+        shifts=(),
+        oblique=(),
+        threshold=-1.0,
+        context_weight=context_weight,
     )
     got = {}
     for weight in (0.0, 0.3, 1.0):
