@@ -603,18 +603,22 @@ class PlaceRecognizer:
         points, source = _points_of(keys["scan"])
         bevs = _timed(timings, "voxelize", voxelize_scan_shifted, points, moves, voxel, source)
         feats = _timed(timings, "encode", self.network.encode, self.params, bevs)
-        pairs = np.arange(len(pool), dtype=np.int32)[:, None]
-        verified = _timed(
+        pairs = np.arange(len(pool))[:, None]
+        return np.asarray(self._verify_pairs(feats, pool, pairs, timings), np.float64)[:, 0]
+
+    def _verify_pairs(self, feat, idx: np.ndarray, views: np.ndarray, timings) -> jax.Array:
+        """``[K, n]`` tau of database row ``idx[k]`` (``-1`` -> ``nan``) against query view
+        ``views[k, j]`` of ``feat`` ``[T, h, w, C]``."""
+        return _timed(
             timings,
             "verify",
             self._kernels.verify_pairs_at,
             self.params,
-            feats,
+            feat,
             self._store.data["entry"],
-            jnp.asarray(pool, np.int32),
-            jnp.asarray(pairs),
+            jnp.asarray(idx, np.int32),
+            jnp.asarray(views, np.int32),
         )
-        return np.asarray(verified, np.float64)[:, 0]
 
     def _align(self, spectra, rows: np.ndarray, timings, stage: str = "align", most: int = 0):
         """:func:`~c2f_jax.alignment.phase_peaks` of the query's structure views against the
@@ -668,16 +672,7 @@ class PlaceRecognizer:
         others ``nan``)."""
         gap = np.abs(metrics.wrap_degrees(self._view_headings[None] - headings[:, None]))
         views = np.argsort(np.nan_to_num(gap), axis=1, kind="stable")[:, : self.config.verify_views]
-        taus = _timed(
-            timings,
-            "verify",
-            self._kernels.verify_pairs_at,
-            self.params,
-            feat,
-            self._store.data["entry"],
-            jnp.asarray(idx, np.int32),
-            jnp.asarray(views, np.int32),
-        )
+        taus = self._verify_pairs(feat, idx, views, timings)
         out = np.full((len(idx), len(self._view_headings)), np.nan)
         np.put_along_axis(out, views, np.asarray(taus, np.float64), axis=1)
         return out
