@@ -527,7 +527,7 @@ class PlaceRecognizer:
             distances, shifts = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
             distances[at], shifts[at] = pool_context[: cfg.k], pool_shifts[: cfg.k]
             pool_taus = pool_taus - cfg.context_weight * pool_context
-        if cfg.aligns and cfg.tie_margin > 0:
+        if cfg.breaks_ties:
             order = self._tie_break(keys["structure_views"], pool, pool_taus, timings)
         else:
             order = np.argsort(-np.nan_to_num(pool_taus, nan=-np.inf), kind="stable")

@@ -134,8 +134,10 @@ class RecognizerConfig:
     ``aligned_weight`` (``cf``; default 0: off, the paper): each verified candidate's tau
     becomes ``(1 - w) tau + w tau_aligned``, where ``tau_aligned`` is the overlap head's tau of
     the query voxelized from that candidate's sensor, as the phase correlation of their
-    structure images places it (the heading of the structure view peaking highest, the
-    translation of its peak): a place seen again a few metres off scores as from its own
+    structure images places it (the heading of the structure view peaking highest, refined to
+    Scan Context's within 7.5 degrees when the config keeps Scan Contexts; the translation of
+    the correlation peak of the query turned by that heading): a place seen again a few metres
+    off scores as from its own
     viewpoint, a look-alike street, whose alignment is wrong, gains little or loses. The
     blend then ranks, is fused with Scan Context, tie-broken and accepted as tau is, and is the
     result's ``taus``. It keeps the structure images (as the tie-break does) and costs, per
@@ -240,9 +242,14 @@ class RecognizerConfig:
 
     @property
     def aligns(self) -> bool:
-        """Whether scans keep structure images: to break near ties (``cf`` with ``tie_margin >
-        0``) or to re-verify the candidates aligned (``aligned_weight > 0``)."""
-        return self.mode == "cf" and (self.tie_margin > 0 or self.aligned_weight > 0)
+        """Whether scans keep structure images and closures get a pose: to break near ties
+        (:attr:`breaks_ties`) or to re-verify the candidates aligned (``aligned_weight > 0``)."""
+        return self.breaks_ties or (self.mode == "cf" and self.aligned_weight > 0)
+
+    @property
+    def breaks_ties(self) -> bool:
+        """Whether near ties are broken by structure alignment (``cf`` with ``tie_margin > 0``)."""
+        return self.mode == "cf" and self.tie_margin > 0
 
     @property
     def fuses_context(self) -> bool:
