@@ -186,6 +186,12 @@ flags.DEFINE_float(
     "the score of the query voxelized from the candidate's sensor as structure alignment places "
     "it; 0: off (the paper). Default: RecognizerConfig's (0).",
 )
+flags.DEFINE_integer(
+    "aligned_top",
+    None,
+    "--aligned_weight re-verifies only this many candidates, the first by the ranking score; 0: "
+    "all. Default: RecognizerConfig's (8).",
+)
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")
 flags.DEFINE_string("out", "results", "Folder receiving the run folders and the 'latest' link.")

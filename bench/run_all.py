@@ -102,6 +102,8 @@ TURN_OPTIONS = {
     "nearest_steps": "steps of --nearest-scans at most, each from the last one's match (1: one)",
     "aligned_weight": "blend each verified tau with the tau of the query voxelized from the "
     "candidate's aligned pose: (1 - w) tau + w tau_aligned (0: off, the paper)",
+    "aligned_top": "--aligned-weight re-verifies only this many candidates, the first by the "
+    "ranking score (0: all)",
 }
 
 

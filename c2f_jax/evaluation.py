@@ -71,7 +71,7 @@ class EvalConfig:
     ``nearest_scans`` / ``nearest_beyond``: a match farther than that many metres replaced by
     the nearest of the database scans that many indices around it, ``nearest_steps`` times at
     most (0: off); ``aligned_weight``: each verified tau blended with the tau of the query
-    voxelized from the candidate's aligned pose (0: off; see
+    voxelized from the candidate's aligned pose (0: off), for the ``aligned_top`` first (see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
@@ -112,6 +112,7 @@ class EvalConfig:
     nearest_beyond: float = RecognizerConfig.nearest_beyond
     nearest_steps: int = RecognizerConfig.nearest_steps
     aligned_weight: float = RecognizerConfig.aligned_weight
+    aligned_top: int = RecognizerConfig.aligned_top
     out: str = "results"
     focus_query: int | None = None
     plots: bool = True
@@ -485,6 +486,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
         nearest_beyond=config.nearest_beyond,
         nearest_steps=config.nearest_steps,
         aligned_weight=config.aligned_weight,
+        aligned_top=config.aligned_top,
     )
 
 

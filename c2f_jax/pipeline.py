@@ -516,7 +516,10 @@ class PlaceRecognizer:
             refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
             pool_headings = np.where(pool >= 0, refined, np.nan)
         if cfg.aligned_weight:
-            aligned = self._verify_aligned(keys, pool, curves, timings)
+            ranked_by = pool_taus
+            if cfg.fuses_context:
+                ranked_by = pool_taus - cfg.context_weight * pool_context
+            aligned = self._aligned_taus(keys, pool, pool_taus, ranked_by, curves, timings)
             pool_taus = (1 - cfg.aligned_weight) * pool_taus + cfg.aligned_weight * aligned
         taus = np.full(len(idx), np.nan)
         taus[at] = pool_taus[: cfg.k]
@@ -566,6 +569,23 @@ class PlaceRecognizer:
         return alignment.tie_break(
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
+
+    def _aligned_taus(self, keys, pool, taus, ranked_by, curves, timings) -> np.ndarray:
+        """``[P]``: :meth:`_verify_aligned` of the ``aligned_top`` rows of ``pool`` first by
+        ``ranked_by`` (``-1`` padding: one compiled shape), ``taus`` for the others."""
+        top = self.config.aligned_top or len(pool)
+        if top >= len(pool):
+            return self._verify_aligned(keys, pool, curves, timings)
+        first = np.argsort(-np.nan_to_num(ranked_by, nan=-np.inf), kind="stable")[:top]
+        first = first[pool[first] >= 0]
+        rows = np.full(top, -1)
+        rows[: len(first)] = pool[first]
+        picked = None if curves is None else np.full((top, curves.shape[1]), np.nan)
+        if curves is not None:
+            picked[: len(first)] = curves[first]
+        aligned = np.array(taus, np.float64)
+        aligned[first] = self._verify_aligned(keys, rows, picked, timings)[: len(first)]
+        return aligned
 
     def _verify_aligned(self, keys, pool: np.ndarray, curves, timings) -> np.ndarray:
         """``[P]`` tau of each database row of ``pool`` (``-1`` -> ``nan``) against the query

@@ -140,8 +140,11 @@ class RecognizerConfig:
     off scores as from its own
     viewpoint, a look-alike street, whose alignment is wrong, gains little or loses. The
     blend then ranks, is fused with Scan Context, tie-broken and accepted as tau is, and is the
-    result's ``taus``. It keeps the structure images (as the tie-break does) and costs, per
-    query, one voxelization, encoder pass and pair verification per verified candidate.
+    result's ``taus``. ``aligned_top`` (default 8; 0: every verified candidate): only that
+    many candidates, the first by the score that ranks them (tau, minus ``context_weight`` x
+    Scan Context distance when fused), are re-verified; the others keep their tau. It keeps the
+    structure images (as the tie-break does) and costs, per query, one voxelization, encoder
+    pass and pair verification per re-verified candidate.
     """
 
     mode: str = "cf"
@@ -175,6 +178,7 @@ class RecognizerConfig:
     nearest_beyond: float = 7.5
     nearest_steps: int = 12
     aligned_weight: float = 0.0
+    aligned_top: int = 8
 
     def __post_init__(self):
         for name, unit in NUMBER_LISTS:
@@ -232,6 +236,8 @@ class RecognizerConfig:
                 f"aligned_weight must be in [0, 1] and needs mode 'cf', got "
                 f"{self.aligned_weight} in mode {self.mode!r}"
             )
+        if self.aligned_top < 0:
+            raise ValueError(f"aligned_top must be >= 0 (0: all), got {self.aligned_top}")
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
 

@@ -894,3 +894,34 @@ def test_aligned_weight_blends_each_tau_with_the_tau_of_the_aligned_query(contex
     itself = float(net.verify(params, feat[0], feat)[0][0])
     at = int(np.flatnonzero(got[1.0].candidates == 3)[0])
     np.testing.assert_allclose(got[1.0].taus[at], itself, atol=1e-5)
+
+
+def test_aligned_top_re_verifies_only_the_first_candidates_by_the_ranking_score():
+    """``aligned_top=2``: the two candidates first by tau minus ``context_weight`` x Scan
+    Context distance get the blend of every candidate re-verified (``aligned_top=0``); the
+    others keep their tau."""
+    net, params = tiny_network()
+    clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
+    base = RecognizerConfig(
+        mode="cf", k=6, num_ranked=6, exclude=0, shifts=(), oblique=(), threshold=-1.0
+    )
+    got = {}
+    for weight, top in ((0.0, 0), (0.5, 0), (0.5, 2)):
+        config = dataclasses.replace(base, aligned_weight=weight, aligned_top=top)
+        rec = PlaceRecognizer(net, params, config)
+        for cloud in clouds:
+            rec.add(cloud)
+        got[weight, top] = rec.query(clouds[5])
+    plain, every, two = got[0.0, 0], got[0.5, 0], got[0.5, 2]
+    score = plain.taus - base.context_weight * plain.context_distances
+    first = np.argsort(-np.nan_to_num(score, nan=-np.inf), kind="stable")[:2]
+    rest = np.setdiff1d(np.flatnonzero(~np.isnan(plain.taus)), first)
+    assert len(rest) == 4
+    np.testing.assert_allclose(two.taus[first], every.taus[first], atol=1e-5)
+    np.testing.assert_allclose(two.taus[rest], plain.taus[rest], atol=1e-6)
+    assert not np.allclose(every.taus[rest], plain.taus[rest], atol=1e-3)
+
+
+def test_aligned_top_must_not_be_negative():
+    with pytest.raises(ValueError, match="aligned_top must be >= 0"):
+        RecognizerConfig(aligned_top=-1)
