@@ -1,14 +1,14 @@
 """What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
 default views, tie-break (its structure views every 15 degrees) and Scan Context in the selection
-and the ranking; with each verified candidate also re-verified against the query voxelized from
-its aligned pose (``aligned_weight=0.5``); with Scan Context in the ranking only
-(``select_context_extra=0``, before the thirty-third session), without it (``context_weight=0``
-too, before the thirtieth), with the tie-break's views at the quarter turns and oblique views
-only (``align_yaws=()``, before the twenty-ninth), with the narrower tie-break by tau of the
-thirteenth to twenty-sixth sessions, each candidate verified against only the 4 or 3 query
-views nearest its Scan Context heading (``verify_views``), without the pose search
-(``pose_yaws=()``: the translation of the best structure view alone, no nearest scan), without
-the tie-break, without the oblique views, and with the query as it is (the paper), in one run.
+and the ranking; with the first 8 verified candidates (``aligned_top``), and with each, also
+re-verified against the query voxelized from its aligned pose (``aligned_weight=0.5``); with Scan
+Context in the ranking only (``select_context_extra=0``, before the thirty-third session), without
+it (``context_weight=0`` too, before the thirtieth), with the tie-break's views at the quarter turns
+and oblique views only (``align_yaws=()``, before the twenty-ninth), with the narrower tie-break by
+tau of the thirteenth to twenty-sixth sessions, each candidate verified against only the 4 or 3
+query views nearest its Scan Context heading (``verify_views``), without the pose search
+(``pose_yaws=()``: the translation of the best structure view alone, no nearest scan), without the
+tie-break, without the oblique views, and with the query as it is (the paper), in one run.
 
     python bench/query_views.py                       # shipped weights, simulated 07
     python bench/query_views.py --database 200 --queries 40
@@ -31,7 +31,8 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 SETTINGS = {
     "defaults": {},
-    "each candidate re-verified aligned (aligned_weight 0.5)": {"aligned_weight": 0.5},
+    "the first 8 candidates re-verified aligned (aligned_weight 0.5)": {"aligned_weight": 0.5},
+    "each candidate re-verified aligned (aligned_top 0)": {"aligned_weight": 0.5, "aligned_top": 0},
     "Scan Context in the ranking only (before)": {"select_context_extra": 0},
     "no Scan Context (before)": {"context_weight": 0.0, "select_context_extra": 0},
     "tie-break views at the quarter turns and oblique views only (before)": {

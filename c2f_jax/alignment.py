@@ -171,12 +171,22 @@ def phase_peaks(
 
 
 @jax.jit
+def subset_peaks(
+    spectra: jax.Array, packed: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``(view [M], shift [M, 2] cells, peak [M], fraction [M, 2])`` of :func:`phase_peaks` of
+    each candidate ``packed[m]`` against its own query views ``spectra[m]`` ``[M, n, ...]``
+    only (``view`` indexes those ``n``)."""
+    out = jax.vmap(lambda s, p: phase_peaks(s, p[None]))(spectra, packed)
+    return tuple(part[:, 0] for part in out)
+
+
+@jax.jit
 def paired_peaks(spectra: jax.Array, packed: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """``(shift [M, 2] cells, peak [M], fraction [M, 2])`` of :func:`phase_peaks` of each
     query view ``spectra[m]`` against its own candidate ``packed[m]`` only (``M`` pairs, not
     ``M x M``)."""
-    _, shift, peak, fraction = jax.vmap(lambda s, p: phase_peaks(s[None], p[None]))(spectra, packed)
-    return shift[:, 0], peak[:, 0], fraction[:, 0]
+    return subset_peaks(spectra[:, None], packed)[1:]
 
 
 @jax.jit

@@ -28,6 +28,7 @@ from c2f_jax.device_store import GrowingStore
 from c2f_jax.query_result import LoopClosure, QueryResult
 from c2f_jax.recognizer_config import (
     ALIGN_YAWS,
+    ALIGNED_VIEWS,
     MODES,
     NEAREST_MARGIN,
     NEAREST_PEAK,
@@ -519,7 +520,9 @@ class PlaceRecognizer:
             ranked_by = pool_taus
             if cfg.fuses_context:
                 ranked_by = pool_taus - cfg.context_weight * pool_context
-            aligned = self._aligned_taus(keys, pool, pool_taus, ranked_by, curves, timings)
+            aligned = self._aligned_taus(
+                keys, pool, pool_taus, ranked_by, pool_headings, curves, timings
+            )
             pool_taus = (1 - cfg.aligned_weight) * pool_taus + cfg.aligned_weight * aligned
         taus = np.full(len(idx), np.nan)
         taus[at] = pool_taus[: cfg.k]
@@ -570,27 +573,30 @@ class PlaceRecognizer:
             taus, offsets, cfg.tie_margin, cfg.tie_radius, peaks, cfg.tie_peak_weight
         )
 
-    def _aligned_taus(self, keys, pool, taus, ranked_by, curves, timings) -> np.ndarray:
+    def _aligned_taus(self, keys, pool, taus, ranked_by, headings, curves, timings) -> np.ndarray:
         """``[P]``: :meth:`_verify_aligned` of the ``aligned_top`` rows of ``pool`` first by
         ``ranked_by`` (``-1`` padding: one compiled shape), ``taus`` for the others."""
         top = self.config.aligned_top or len(pool)
         if top >= len(pool):
-            return self._verify_aligned(keys, pool, curves, timings)
+            return self._verify_aligned(keys, pool, headings, curves, timings)
         first = np.argsort(-np.nan_to_num(ranked_by, nan=-np.inf), kind="stable")[:top]
         first = first[pool[first] >= 0]
-        rows = np.full(top, -1)
-        rows[: len(first)] = pool[first]
-        picked = None if curves is None else np.full((top, curves.shape[1]), np.nan)
+        picked = np.full(top, -1)
+        picked[: len(first)] = pool[first]
+        around = np.zeros(top)
+        around[: len(first)] = headings[first]
+        near = None if curves is None else np.full((top, curves.shape[1]), np.nan)
         if curves is not None:
-            picked[: len(first)] = curves[first]
+            near[: len(first)] = curves[first]
         aligned = np.array(taus, np.float64)
-        aligned[first] = self._verify_aligned(keys, rows, picked, timings)[: len(first)]
+        aligned[first] = self._verify_aligned(keys, picked, around, near, timings)[: len(first)]
         return aligned
 
-    def _verify_aligned(self, keys, pool: np.ndarray, curves, timings) -> np.ndarray:
+    def _verify_aligned(self, keys, pool: np.ndarray, around, curves, timings) -> np.ndarray:
         """``[P]`` tau of each database row of ``pool`` (``-1`` -> ``nan``) against the query
         (``keys["scan"]``) voxelized from that row's sensor (:func:`~c2f_jax.alignment.
-        moves_onto`): the heading of the structure view whose phase correlation peaks highest,
+        moves_onto`): the heading of the structure view whose phase correlation peaks highest
+        of the ``ALIGNED_VIEWS`` nearest the row's heading ``around`` ``[P]`` (degrees),
         refined to Scan Context's within its 15 degrees when ``curves`` ``[P, S]`` (the Scan
         Context distances by column shift) are given, and the translation of the correlation
         peak of the query's structure turned by that heading; one voxelization and one encoder
@@ -598,13 +604,17 @@ class PlaceRecognizer:
         rows = np.flatnonzero(pool >= 0)
         if not len(rows):
             return np.full(len(pool), np.nan)
-        view, shift, _, fraction = self._align(
-            keys["structure_views"], pool[rows], timings, most=len(pool)
-        )
-        headings = np.zeros(len(pool))
-        headings[rows] = self._structure_headings[view]
-        voxel = self.model_config.voxel
         structures = self._store.data["structure"]
+        packed = jnp.take(structures, np.maximum(pool, 0), axis=0)
+        gap = metrics.wrap_degrees(self._structure_headings[None] - np.nan_to_num(around)[:, None])
+        views = np.argsort(np.abs(gap), axis=1, kind="stable")[:, :ALIGNED_VIEWS]
+        spectra = keys["structure_views"][jnp.asarray(views)]
+        view, shift, _, fraction = (
+            np.asarray(part)
+            for part in _timed(timings, "align", alignment.subset_peaks, spectra, packed)
+        )
+        headings = self._structure_headings[views[np.arange(len(pool)), view]]
+        voxel = self.model_config.voxel
         size = structures.shape[-2]
         if curves is not None:
             near = scan_context.heading_near(
@@ -614,10 +624,11 @@ class PlaceRecognizer:
             turned = _turns_by(-headings)
             images = self._structure_images(keys["scan"], turned, timings, "align")
             spectra = _timed(timings, "align", alignment.view_spectra, images)
-            packed = jnp.take(structures, np.maximum(pool, 0), axis=0)
-            shift, _, fraction = _timed(timings, "align", alignment.paired_peaks, spectra, packed)
-            shift, fraction = np.asarray(shift)[rows], np.asarray(fraction)[rows]
-        translations = alignment.shift_metres(shift + fraction, voxel, size)
+            shift, _, fraction = (
+                np.asarray(part)
+                for part in _timed(timings, "align", alignment.paired_peaks, spectra, packed)
+            )
+        translations = alignment.shift_metres(shift[rows] + fraction[rows], voxel, size)
         moves = np.zeros((len(pool), 3), np.float32)
         moves[rows] = alignment.moves_onto(headings[rows], translations)
         points, source = _points_of(keys["scan"])

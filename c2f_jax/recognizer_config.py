@@ -15,6 +15,7 @@ ALIGN_YAWS = tuple(float(a) for a in range(15, 360, 15) if a % 45)  # 16 heading
 POSE_YAWS = tuple(float(a) for a in np.arange(-9.0, 9.01, 1.5))  # 13 turns about the heading
 NEAREST_MARGIN = 0.3  # metres a neighbour of the match must be nearer to replace it
 NEAREST_PEAK = 0.5  # and the fraction of the match's correlation peak its own must reach
+ALIGNED_VIEWS = 5  # structure views nearest a candidate's heading that aligned_weight aligns
 # the fields that hold lists of numbers, with their unit (for messages and command lines)
 NUMBER_LISTS = (
     ("shifts", "metres"),

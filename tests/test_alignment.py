@@ -258,3 +258,19 @@ def test_paired_peaks_are_the_diagonal_of_every_view_against_every_row(seed, cou
         np.testing.assert_array_equal(np.asarray(shift)[m], np.asarray(want_shift)[0])
         np.testing.assert_allclose(np.asarray(peak)[m], np.asarray(want_peak)[0], rtol=1e-5)
         np.testing.assert_allclose(np.asarray(fraction)[m], np.asarray(want_fraction)[0], atol=1e-5)
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 3), st.integers(1, 3))
+def test_subset_peaks_are_phase_peaks_of_each_rows_own_views(seed, count, views):
+    """Each row correlated with its own ``views`` query views gives what ``phase_peaks`` of
+    those views against that row alone gives."""
+    rng = np.random.default_rng(seed)
+    images = rng.random((count * views + count, 32, 32)) < 0.1
+    spectra = alignment.view_spectra(jnp.asarray(images[: count * views]))
+    packed = alignment.pack(jnp.asarray(images[count * views :]))
+    got = alignment.subset_peaks(spectra.reshape(count, views, *spectra.shape[1:]), packed)
+    for m in range(count):
+        want = alignment.phase_peaks(spectra[m * views : (m + 1) * views], packed[m : m + 1])
+        for part, single in zip(got, want):
+            np.testing.assert_allclose(np.asarray(part)[m], np.asarray(single)[0], atol=1e-5)

@@ -865,8 +865,9 @@ def test_nearest_steps_walk_a_far_match_along_the_drive_to_the_nearest_scan():
 def test_aligned_weight_blends_each_tau_with_the_tau_of_the_aligned_query(context_weight):
     """The candidates are those of tau alone; each verified tau is ``(1 - w) tau + w
     tau_aligned``, and the query that is database scan 3 aligns with scan 3 as it is: its
-    aligned tau is scan 3's tau against itself (the heading from the structure views alone,
-    and refined by Scan Context)."""
+    aligned tau is scan 3's tau against itself (the heading from the structure views nearest
+    the verified one, alone and refined by Scan Context; one verified view, as random weights
+    may score a turned view of a scan above the scan itself)."""
     net, params = tiny_network()
     clouds = [np.asarray(s.points, np.float32) for s in toy()[1][:12]]
     base = RecognizerConfig(
@@ -874,6 +875,7 @@ def test_aligned_weight_blends_each_tau_with_the_tau_of_the_aligned_query(contex
         k=6,
         num_ranked=6,
         exclude=0,
+        verify_turns=1,
         shifts=(),
         oblique=(),
         threshold=-1.0,

@@ -25,5 +25,5 @@ def test_each_setting_times_the_stages_it_runs():
     assert "context" not in rows["no Scan Context (before)"]["stages"]
     assert "context" in rows["Scan Context in the ranking only (before)"]["stages"]
     assert "align" not in rows["no structure tie-break"]["stages"]
-    aligned = rows["each candidate re-verified aligned (aligned_weight 0.5)"]["stages"]
-    assert aligned["encode"] > 0 and "align" in aligned
+    for name in [name for name in rows if "re-verified aligned" in name]:
+        assert rows[name]["stages"]["encode"] > 0 and "align" in rows[name]["stages"]
