@@ -190,7 +190,7 @@ flags.DEFINE_integer(
     "aligned_top",
     None,
     "--aligned_weight re-verifies only this many candidates, the first by the ranking score; 0: "
-    "all. Default: RecognizerConfig's (8).",
+    "all. Default: RecognizerConfig's (0).",
 )
 flags.DEFINE_integer("focus_query", None, "Scan for the descriptor-distance plot.")
 flags.DEFINE_integer("seed", 0, "Simulator seed / random-init seed.")

@@ -31,8 +31,8 @@ from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 SETTINGS = {
     "defaults": {},
-    "the first 8 candidates re-verified aligned (aligned_weight 0.5)": {"aligned_weight": 0.5},
-    "each candidate re-verified aligned (aligned_top 0)": {"aligned_weight": 0.5, "aligned_top": 0},
+    "each candidate re-verified aligned (aligned_weight 0.5)": {"aligned_weight": 0.5},
+    "the first 8 re-verified aligned (aligned_top 8)": {"aligned_weight": 0.5, "aligned_top": 8},
     "Scan Context in the ranking only (before)": {"select_context_extra": 0},
     "no Scan Context (before)": {"context_weight": 0.0, "select_context_extra": 0},
     "tie-break views at the quarter turns and oblique views only (before)": {

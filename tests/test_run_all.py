@@ -41,7 +41,7 @@ def _args(tmp_path: Path, **changes) -> argparse.Namespace:
         nearest_beyond=7.5,
         nearest_steps=12,
         aligned_weight=0.0,
-        aligned_top=8,
+        aligned_top=0,
         render_workers=1,
         out=tmp_path,
     )
