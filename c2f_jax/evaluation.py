@@ -71,7 +71,7 @@ class EvalConfig:
     ``nearest_scans`` / ``nearest_beyond``: a match farther than that many metres replaced by
     the nearest of the database scans that many indices around it, ``nearest_steps`` times at
     most (0: off); ``aligned_weight``: each verified tau blended with the tau of the query
-    voxelized from the candidate's aligned pose (0: off), for the ``aligned_top`` first (see
+    voxelized from the candidate's aligned pose (0: off), ``aligned_top`` candidates (0: all; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
     shifts or oblique views and ``tie_margin = context_weight = 0``).
     """
