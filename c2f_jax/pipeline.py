@@ -581,15 +581,13 @@ class PlaceRecognizer:
             return self._verify_aligned(keys, pool, headings, curves, timings)
         first = np.argsort(-np.nan_to_num(ranked_by, nan=-np.inf), kind="stable")[:top]
         first = first[pool[first] >= 0]
-        picked = np.full(top, -1)
-        picked[: len(first)] = pool[first]
-        around = np.zeros(top)
-        around[: len(first)] = headings[first]
-        near = None if curves is None else np.full((top, curves.shape[1]), np.nan)
-        if curves is not None:
-            near[: len(first)] = curves[first]
+        at = np.zeros(top, int)  # positions in pool; the padding rows are skipped by -1
+        at[: len(first)] = first
+        picked = np.where(np.arange(top) < len(first), pool[at], -1)
+        near = None if curves is None else curves[at]
         aligned = np.array(taus, np.float64)
-        aligned[first] = self._verify_aligned(keys, picked, around, near, timings)[: len(first)]
+        verified = self._verify_aligned(keys, picked, headings[at], near, timings)
+        aligned[first] = verified[: len(first)]
         return aligned
 
     def _verify_aligned(self, keys, pool: np.ndarray, around, curves, timings) -> np.ndarray:
