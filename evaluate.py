@@ -184,7 +184,7 @@ flags.DEFINE_float(
     None,
     "cf: each verified candidate's overlap score becomes (1 - w) tau + w tau_aligned, tau_aligned "
     "the score of the query voxelized from the candidate's sensor as structure alignment places "
-    "it; 0: off (the paper). Default: RecognizerConfig's (0).",
+    "it; 0: off (the paper). Default: RecognizerConfig's (0.5).",
 )
 flags.DEFINE_integer(
     "aligned_top",

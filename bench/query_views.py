@@ -1,7 +1,8 @@
 """What the query's extra views cost: per-query latency of ``PlaceRecognizer.query`` with the
-default views, tie-break (its structure views every 15 degrees) and Scan Context in the selection
-and the ranking; with the first 8 verified candidates (``aligned_top``), and with each, also
-re-verified against the query voxelized from its aligned pose (``aligned_weight=0.5``); with Scan
+default views, tie-break (its structure views every 15 degrees), Scan Context in the selection
+and the ranking and each verified candidate re-verified against the query voxelized from its
+aligned pose (``aligned_weight=0.5``); with only the first 8 re-verified (``aligned_top``); with
+none re-verified (``aligned_weight=0``, before the forty-sixth session) and, from there, with Scan
 Context in the ranking only (``select_context_extra=0``, before the thirty-third session), without
 it (``context_weight=0`` too, before the thirtieth), with the tie-break's views at the quarter turns
 and oblique views only (``align_yaws=()``, before the twenty-ninth), with the narrower tie-break by
@@ -29,18 +30,21 @@ import numpy as np
 
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
+OFF = {"aligned_weight": 0.0}  # the defaults before the forty-sixth session
 SETTINGS = {
     "defaults": {},
-    "each candidate re-verified aligned (aligned_weight 0.5)": {"aligned_weight": 0.5},
-    "the first 8 re-verified aligned (aligned_top 8)": {"aligned_weight": 0.5, "aligned_top": 8},
-    "Scan Context in the ranking only (before)": {"select_context_extra": 0},
-    "no Scan Context (before)": {"context_weight": 0.0, "select_context_extra": 0},
+    "the first 8 re-verified aligned (aligned_top 8)": {"aligned_top": 8},
+    "not re-verified aligned (aligned_weight 0, before)": OFF,
+    "Scan Context in the ranking only (before)": {**OFF, "select_context_extra": 0},
+    "no Scan Context (before)": {**OFF, "context_weight": 0.0, "select_context_extra": 0},
     "tie-break views at the quarter turns and oblique views only (before)": {
+        **OFF,
         "align_yaws": (),
         "context_weight": 0.0,
         "select_context_extra": 0,
     },
     "tie-break by tau, margin 0.05 (before)": {
+        **OFF,
         "tie_margin": 0.05,
         "tie_peak_weight": 0.0,
         "align_yaws": (),
@@ -50,9 +54,10 @@ SETTINGS = {
     "4 views per candidate, nearest its Scan Context heading": {"verify_views": 4},
     "3 views per candidate, nearest its Scan Context heading": {"verify_views": 3},
     "no pose search (nor the nearest scan)": {"pose_yaws": ()},
-    "no structure tie-break": {"tie_margin": 0.0},
+    "no structure alignment (no tie-break, not re-verified aligned)": {**OFF, "tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
     "the paper (one view)": {
+        **OFF,
         "verify_turns": 1,
         "select_turns": 1,
         "shifts": (),

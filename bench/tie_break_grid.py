@@ -193,12 +193,17 @@ def without_views(run: dict, drop) -> dict:
     indices ``drop`` (the order of ``view_taus``: the quarter turns, ``shifts``,
     ``verify_shifts``, ``oblique``): the ranking as if the recognizer had not verified them.
     Exact for views that do not select (``verify_shifts``, the oblique views without
-    ``select_oblique``)."""
+    ``select_oblique``) in a run whose taus were not re-verified aligned (``aligned_weight``)."""
     views = run["views"]
     if views is None:
         raise SystemExit("the run stored no per-view taus (view_taus); rerun it to drop views")
     if run["saved"].get("verify_penalty"):
         raise SystemExit("the run penalised some views (verify_penalty); views cannot be dropped")
+    if run["saved"].get("aligned_weight"):
+        raise SystemExit(
+            "the run blended each tau with an aligned re-verification (aligned_weight): views "
+            "cannot be dropped; rerun it with --aligned-weight 0"
+        )
     drop = sorted({int(i) for i in drop})
     if drop and not 0 <= drop[0] <= drop[-1] < views.shape[-1]:
         raise SystemExit(f"views {drop}: the run verified {views.shape[-1]} views, 0-based")

@@ -73,7 +73,7 @@ class EvalConfig:
     most (0: off); ``aligned_weight``: each verified tau blended with the tau of the query
     voxelized from the candidate's aligned pose (0: off), ``aligned_top`` candidates (0: all; see
     :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
-    shifts or oblique views and ``tie_margin = context_weight = 0``).
+    shifts or oblique views and ``tie_margin = context_weight = aligned_weight = 0``).
     """
 
     dataset: str = "sim"

@@ -395,7 +395,7 @@ class PlaceRecognizer:
         probed = self._with_probe(views, extra[self._probe_rows], keys, timings)
         if spectra is not None:
             probed["structure_views"] = spectra
-        if self.config.aligned_weight:
+        if self.config.reverifies_aligned:
             probed["scan"] = scan
         turned = views[:: self._turns // self.config.verify_turns]
         return views[0], keys, jnp.concatenate([turned, extra]), probed
@@ -516,7 +516,7 @@ class PlaceRecognizer:
         if cfg.uses_context:
             refined = scan_context.heading_near(np.nan_to_num(curves, nan=1.0), pool_headings)
             pool_headings = np.where(pool >= 0, refined, np.nan)
-        if cfg.aligned_weight:
+        if cfg.reverifies_aligned:
             ranked_by = pool_taus
             if cfg.fuses_context:
                 ranked_by = pool_taus - cfg.context_weight * pool_context

@@ -132,7 +132,8 @@ class RecognizerConfig:
     longer than ``nearest_beyond``: a walk along the database's drive towards the query. Costs,
     for those queries only, the FFTs of ``2 nearest_scans`` more structure images against the
     pose views per step.
-    ``aligned_weight`` (``cf``; default 0: off, the paper): each verified candidate's tau
+    ``aligned_weight`` (``cf``; default 0.5 since the forty-sixth session; 0: off, the paper):
+    each verified candidate's tau
     becomes ``(1 - w) tau + w tau_aligned``, where ``tau_aligned`` is the overlap head's tau of
     the query voxelized from that candidate's sensor, as the phase correlation of their
     structure images places it (the heading of the structure view peaking highest of the
@@ -178,7 +179,7 @@ class RecognizerConfig:
     nearest_scans: int = 5
     nearest_beyond: float = 7.5
     nearest_steps: int = 12
-    aligned_weight: float = 0.0
+    aligned_weight: float = 0.5
     aligned_top: int = 0
 
     def __post_init__(self):
@@ -232,11 +233,8 @@ class RecognizerConfig:
                 f"nearest_scans and nearest_beyond must be >= 0 and nearest_steps >= 1, got "
                 f"{self.nearest_scans}, {self.nearest_beyond}, {self.nearest_steps}"
             )
-        if not 0 <= self.aligned_weight <= 1 or (self.aligned_weight and self.mode != "cf"):
-            raise ValueError(
-                f"aligned_weight must be in [0, 1] and needs mode 'cf', got "
-                f"{self.aligned_weight} in mode {self.mode!r}"
-            )
+        if not 0 <= self.aligned_weight <= 1:
+            raise ValueError(f"aligned_weight must be in [0, 1], got {self.aligned_weight}")
         if self.aligned_top < 0:
             raise ValueError(f"aligned_top must be >= 0 (0: all), got {self.aligned_top}")
         if self.storage not in STORAGE_FORMATS:
@@ -251,7 +249,12 @@ class RecognizerConfig:
     def aligns(self) -> bool:
         """Whether scans keep structure images and closures get a pose: to break near ties
         (:attr:`breaks_ties`) or to re-verify the candidates aligned (``aligned_weight > 0``)."""
-        return self.breaks_ties or (self.mode == "cf" and self.aligned_weight > 0)
+        return self.breaks_ties or self.reverifies_aligned
+
+    @property
+    def reverifies_aligned(self) -> bool:
+        """Whether verified candidates are re-verified aligned (``cf`` with ``aligned_weight``)."""
+        return self.mode == "cf" and self.aligned_weight > 0
 
     @property
     def breaks_ties(self) -> bool:

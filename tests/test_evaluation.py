@@ -27,7 +27,7 @@ def toy_run(tmp_path_factory):
     """One online loop by hand, then evaluate() at the median top-1 score as threshold."""
     seq = ToySequence()
     net, params = tiny_network()
-    plain = dict(select_context_extra=0)  # the first k verified, so Table III applies
+    plain = dict(select_context_extra=0, aligned_weight=0.0)  # Table III: the first k, by tau
     rec = PlaceRecognizer(
         net, params, RecognizerConfig(mode="cf", k=4, num_ranked=25, exclude=10, **plain)
     )

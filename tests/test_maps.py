@@ -13,7 +13,7 @@ from c2f_jax import maps
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
 
 MAPPED = 30  # scans in the map; the toy's later lap queries it
-BARE = dict(tie_margin=0.0, context_weight=0.0, select_context_extra=0)  # no structure, no contexts
+BARE = dict(tie_margin=0.0, context_weight=0.0, select_context_extra=0, aligned_weight=0.0)
 
 
 @functools.lru_cache

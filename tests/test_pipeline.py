@@ -21,9 +21,11 @@ EXCLUDE = 10
 
 def RecognizerConfig(**settings) -> _RecognizerConfig:  # noqa: N802
     """The recognizer's config with the descriptor's first ``k`` verified (no Scan Context in
-    the selection; ``tests/test_select_context.py`` tests that) and no ``verify_shifts`` views
-    (tested by their own test), unless ``settings`` say."""
-    return _RecognizerConfig(**{"select_context_extra": 0, "verify_shifts": (), **settings})
+    the selection; ``tests/test_select_context.py`` tests that), no ``verify_shifts`` views
+    (tested by their own test) and each verified tau kept as verified (``aligned_weight``,
+    tested by its own tests), unless ``settings`` say."""
+    plain = {"select_context_extra": 0, "verify_shifts": (), "aligned_weight": 0.0}
+    return _RecognizerConfig(**{**plain, **settings})
 
 
 @functools.lru_cache
@@ -205,8 +207,9 @@ def test_bad_config():
         RecognizerConfig(nearest_beyond=-1.0)
     with pytest.raises(ValueError, match="aligned_weight must be in"):
         RecognizerConfig(aligned_weight=1.5)
-    with pytest.raises(ValueError, match="needs mode 'cf', got 0.5 in mode 'ad'"):
-        RecognizerConfig(mode="ad", aligned_weight=0.5)
+    assert _RecognizerConfig().reverifies_aligned
+    assert not _RecognizerConfig(mode="ad").reverifies_aligned
+    assert not _RecognizerConfig(aligned_weight=0.0).reverifies_aligned
 
 
 @pytest.mark.parametrize(

@@ -24,6 +24,9 @@ def test_each_setting_times_the_stages_it_runs():
     assert "context" in rows["defaults"]["stages"]
     assert "context" not in rows["no Scan Context (before)"]["stages"]
     assert "context" in rows["Scan Context in the ranking only (before)"]["stages"]
-    assert "align" not in rows["no structure tie-break"]["stages"]
-    for name in [name for name in rows if "re-verified aligned" in name]:
+    assert (
+        "align"
+        not in rows["no structure alignment (no tie-break, not re-verified aligned)"]["stages"]
+    )
+    for name in ("defaults", "the first 8 re-verified aligned (aligned_top 8)"):
         assert rows[name]["stages"]["encode"] > 0 and "align" in rows[name]["stages"]

@@ -100,6 +100,7 @@ def _toy_view_run(out, seq, verify_shifts):
         tie_margin=0.3,
         context_weight=0.5,
         select_context_extra=3,
+        aligned_weight=0.0,  # each candidate's tau its best view's, as the tool reads it
         plots=False,
         scan_context=False,
     )
@@ -137,3 +138,6 @@ def test_dropping_a_verify_only_view_gives_the_run_without_it(tmp_path):
         assert np.isnan(f["taus"][:, :k]).any()  # some verified candidate lay beyond the k-th
     with pytest.raises(SystemExit, match="verified 6 views"):
         tie_break_grid.without_views(with_view, [6])
+    realigned = {**with_view, "saved": {**with_view["saved"], "aligned_weight": 0.5}}
+    with pytest.raises(SystemExit, match="aligned_weight"):
+        tie_break_grid.without_views(realigned, [4])
