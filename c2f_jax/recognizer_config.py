@@ -133,15 +133,14 @@ class RecognizerConfig:
     for those queries only, the FFTs of ``2 nearest_scans`` more structure images against the
     pose views per step.
     ``aligned_weight`` (``cf``; default 0.5 since the forty-sixth session; 0: off, the paper):
-    each verified candidate's tau
-    becomes ``(1 - w) tau + w tau_aligned``, where ``tau_aligned`` is the overlap head's tau of
-    the query voxelized from that candidate's sensor, as the phase correlation of their
-    structure images places it (the heading of the structure view peaking highest of the
-    ``ALIGNED_VIEWS`` (5) nearest the candidate's verified heading, refined to Scan Context's
-    within 7.5 degrees when the config keeps Scan Contexts; the translation of the correlation
-    peak of the query turned by that heading): a place seen again a few metres off scores as
-    from its own viewpoint, a look-alike street, whose alignment is wrong, gains little or
-    loses. The blend then ranks, is fused with Scan Context, tie-broken and accepted as tau
+    each verified candidate's tau becomes ``(1 - w) tau + w tau_aligned``, where
+    ``tau_aligned`` is the overlap head's tau of the query voxelized from that candidate's
+    sensor, as the phase correlation of their structure images places it (the heading of the
+    structure view peaking highest of the ``ALIGNED_VIEWS`` (5) nearest the candidate's
+    verified heading, refined to Scan Context's within 7.5 degrees when the config keeps Scan
+    Contexts; the translation of the correlation peak of the query turned by that heading): a
+    place seen again a few metres off scores as from its own viewpoint, a look-alike street,
+    whose alignment is wrong, gains little or loses. Ignored outside ``cf``. The blend then ranks, is fused with Scan Context, tie-broken and accepted as tau
     is, and is the result's ``taus``. ``aligned_top`` (default 0: every verified candidate):
     only that many candidates, the first by the score that ranks them (tau, minus
     ``context_weight`` x Scan Context distance when fused), are re-verified; the others keep
