@@ -9,7 +9,8 @@ and oblique views only (``align_yaws=()``, before the twenty-ninth), with the na
 tau of the thirteenth to twenty-sixth sessions, each candidate verified against only the 4 or 3
 query views nearest its Scan Context heading (``verify_views``), without the pose search
 (``pose_yaws=()``: the translation of the best structure view alone, no nearest scan), without the
-tie-break, without the oblique views, and with the query as it is (the paper), in one run.
+tie-break, without the oblique views, with four more (60, 120, 240 and 300 degrees, taken from
+the tie-break's views) and with the query as it is (the paper), in one run.
 
     python bench/query_views.py                       # shipped weights, simulated 07
     python bench/query_views.py --database 200 --queries 40
@@ -29,6 +30,7 @@ import time
 import numpy as np
 
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
+from c2f_jax.recognizer_config import ALIGN_YAWS
 
 OFF = {"aligned_weight": 0.0}  # the defaults before the forty-sixth session
 SETTINGS = {
@@ -56,6 +58,10 @@ SETTINGS = {
     "no pose search (nor the nearest scan)": {"pose_yaws": ()},
     "no structure alignment (no tie-break, not re-verified aligned)": {**OFF, "tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
+    "four more oblique views, at 60, 120, 240 and 300 degrees": {
+        "oblique": (45.0, 135.0, 225.0, 315.0, 60.0, 120.0, 240.0, 300.0),
+        "align_yaws": tuple(a for a in ALIGN_YAWS if a % 60),
+    },
     "the paper (one view)": {
         **OFF,
         "verify_turns": 1,
