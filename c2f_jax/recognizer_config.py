@@ -140,11 +140,11 @@ class RecognizerConfig:
     verified heading, refined to Scan Context's within 7.5 degrees when the config keeps Scan
     Contexts; the translation of the correlation peak of the query turned by that heading): a
     place seen again a few metres off scores as from its own viewpoint, a look-alike street,
-    whose alignment is wrong, gains little or loses. Ignored outside ``cf``. The blend then ranks, is fused with Scan Context, tie-broken and accepted as tau
-    is, and is the result's ``taus``. ``aligned_top`` (default 0: every verified candidate):
-    only that many candidates, the first by the score that ranks them (tau, minus
-    ``context_weight`` x Scan Context distance when fused), are re-verified; the others keep
-    their tau. It keeps the structure images (as the tie-break does) and costs, per query, one
+    whose alignment is wrong, gains little or loses. Ignored outside ``cf``. The blend then
+    ranks, is fused with Scan Context, tie-broken and accepted as tau is, and is the result's
+    ``taus``. ``aligned_top`` (default 0: every verified candidate): only that many
+    candidates, the first by the score that ranks them (tau, minus ``context_weight`` x Scan
+    Context distance when fused), are re-verified; the others keep their tau. It keeps the structure images (as the tie-break does) and costs, per query, one
     voxelization, encoder pass and pair verification per re-verified candidate.
     """
 
