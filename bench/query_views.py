@@ -59,7 +59,7 @@ SETTINGS = {
     "no structure alignment (no tie-break, not re-verified aligned)": {**OFF, "tie_margin": 0.0},
     "no oblique views": {"oblique": ()},
     "four more oblique views, at 60, 120, 240 and 300 degrees": {
-        "oblique": (45.0, 135.0, 225.0, 315.0, 60.0, 120.0, 240.0, 300.0),
+        "oblique": (*RecognizerConfig.oblique, 60.0, 120.0, 240.0, 300.0),
         "align_yaws": tuple(a for a in ALIGN_YAWS if a % 60),
     },
     "the paper (one view)": {
