@@ -42,6 +42,12 @@ flags.DEFINE_float(
     "Accept a loop closure when its score (cf: tau minus context_weight x the Scan Context "
     "distance) reaches this.",
 )
+flags.DEFINE_bool(
+    "paper",
+    False,
+    "The paper's recognizer: every addition of this project off (RecognizerConfig.paper); the "
+    "options below, where given, apply on top.",
+)
 flags.DEFINE_integer(
     "verify_turns",
     None,
@@ -217,7 +223,8 @@ def main(argv):
                 given[name] = tuple(float(s) for s in given[name])
             except ValueError:
                 sys.exit(f"evaluate.py: --{name} takes {unit}, got {','.join(given[name])!r}")
-    config = EvalConfig(**{k: v for k, v in given.items() if v is not None})
+    make = EvalConfig.paper if _F.paper else EvalConfig
+    config = make(**{k: v for k, v in given.items() if v is not None})
     try:
         folder, result = evaluate(config)
     except (ValueError, FileNotFoundError, ImportError) as err:

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from run_all import TURN_OPTIONS, add_turn_options
+from run_all import TURN_OPTIONS, add_turn_options, parse_turn_options
 
 from c2f_jax import metrics
 from c2f_jax.evaluation import (
@@ -68,7 +68,7 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--render-workers", type=int, default=0, help="processes rendering missing scans (0: cores)"
     )
-    return parser.parse_args(argv)
+    return parse_turn_options(parser, argv)
 
 
 def sequence_recall(

@@ -38,6 +38,7 @@ from c2f_jax.config import TURNS
 from c2f_jax.evaluation import EvalConfig, evaluate, prerender_sim
 from c2f_jax.paths import cache_dir
 from c2f_jax.pipeline import RecognizerConfig
+from c2f_jax.recognizer_config import PAPER
 from c2f_jax.report import jsonable
 
 SEQUENCES = ("00", "02", "05", "06", "07", "08")
@@ -130,7 +131,14 @@ def yes_no(text: str) -> bool:
 
 
 def add_turn_options(parser: argparse.ArgumentParser) -> None:
-    """``--verify-turns``, ``--describe-turns``, ... (RecognizerConfig's defaults)."""
+    """``--verify-turns``, ``--describe-turns``, ... (RecognizerConfig's defaults) and
+    ``--paper`` (parse with :func:`parse_turn_options`)."""
+    parser.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's recognizer: every addition of this project off (RecognizerConfig."
+        "paper); the options above, where given, apply on top",
+    )
     for name, text in TURN_OPTIONS.items():
         flag = "--" + name.replace("_", "-")
         default = getattr(RecognizerConfig, name)
@@ -143,6 +151,20 @@ def add_turn_options(parser: argparse.ArgumentParser) -> None:
         else:
             choices = TURNS if name.endswith("_turns") else None
             parser.add_argument(flag, type=int, default=default, choices=choices, help=text)
+
+
+def parse_turn_options(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """``parser``'s arguments; with ``--paper``, :data:`~c2f_jax.recognizer_config.PAPER` in
+    place of the defaults of :func:`add_turn_options`'s options (those given still win)."""
+    args = parser.parse_args(argv)
+    if args.paper:
+        defaults = {name: parser.get_default(name) for name in PAPER}
+        parser.set_defaults(**PAPER)
+        try:
+            args = parser.parse_args(argv)
+        finally:
+            parser.set_defaults(**defaults)
+    return args
 
 
 def turn_settings(args) -> dict[str, Any]:
@@ -186,7 +208,7 @@ def parse() -> argparse.Namespace:
         "--render-workers", type=int, default=0, help="processes rendering missing scans (0: cores)"
     )
     add_turn_options(parser)
-    args = parser.parse_args()
+    args = parse_turn_options(parser)
     args.sequences = args.sequences or list(QUICK_SEQUENCES if args.quick else SEQUENCES)
     args.stride = args.stride or (10 if args.quick else 1)
     args.exhaustive_scans = args.exhaustive_scans or (100 if args.quick else 400)

@@ -29,6 +29,7 @@ from c2f_jax.pipeline import (
     RecognizerConfig,
     descriptor_similarity,
 )
+from c2f_jax.recognizer_config import PAPER
 
 DEMO_TRAJECTORY = "07"
 DEFAULT_SEQUENCE = {"sim": DEMO_TRAJECTORY, "kitti": "00", "kitti360": "0009", "folder": None}
@@ -72,8 +73,8 @@ class EvalConfig:
     the nearest of the database scans that many indices around it, ``nearest_steps`` times at
     most (0: off); ``aligned_weight``: each verified tau blended with the tau of the query
     voxelized from the candidate's aligned pose (0: off), ``aligned_top`` candidates (0: all; see
-    :class:`~c2f_jax.pipeline.RecognizerConfig`; the paper's is 1 for each ``*_turns``, no
-    shifts or oblique views and ``tie_margin = context_weight = aligned_weight = 0``).
+    :class:`~c2f_jax.pipeline.RecognizerConfig`). :meth:`paper`: the paper's recognizer
+    (:data:`~c2f_jax.recognizer_config.PAPER`).
     """
 
     dataset: str = "sim"
@@ -119,6 +120,13 @@ class EvalConfig:
     progress: bool = True
     scan_context: bool = True
     save_map: bool = False
+
+    @classmethod
+    def paper(cls, **changes) -> EvalConfig:
+        """An evaluation of the paper's recognizer (every addition of this project off, as
+        :meth:`RecognizerConfig.paper <c2f_jax.recognizer_config.RecognizerConfig.paper>`),
+        ``changes`` on top."""
+        return cls(**{**PAPER, **changes})
 
     def resolved(self) -> EvalConfig:
         """Defaults that depend on other fields filled in."""

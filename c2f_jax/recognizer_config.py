@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
@@ -16,6 +17,26 @@ POSE_YAWS = tuple(float(a) for a in np.arange(-9.0, 9.01, 1.5))  # 13 turns abou
 NEAREST_MARGIN = 0.3  # metres a neighbour of the match must be nearer to replace it
 NEAREST_PEAK = 0.5  # and the fraction of the match's correlation peak its own must reach
 ALIGNED_VIEWS = 5  # structure views nearest a candidate's heading that aligned_weight aligns
+# every addition of this project off: the paper's coarse-to-fine (RecognizerConfig.paper)
+PAPER = MappingProxyType(
+    {
+        "verify_turns": 1,
+        "describe_turns": 1,
+        "union_turns": 1,
+        "select_turns": 1,
+        "verify_penalty": 0.0,
+        "shifts": (),
+        "verify_shifts": (),
+        "oblique": (),
+        "tie_margin": 0.0,
+        "context_weight": 0.0,
+        "verify_views": 0,
+        "select_context_extra": 0,
+        "pose_yaws": (),
+        "nearest_scans": 0,
+        "aligned_weight": 0.0,
+    }
+)
 # the fields that hold lists of numbers, with their unit (for messages and command lines)
 NUMBER_LISTS = (
     ("shifts", "metres"),
@@ -28,7 +49,9 @@ NUMBER_LISTS = (
 
 @dataclass(frozen=True)
 class RecognizerConfig:
-    """``k``: candidates verified in ``cf``; ``num_ranked``: descriptor candidates kept per query
+    """The defaults are this project's recognizer; :meth:`paper` gives the paper's (every
+    addition below that says "the paper" at its off value).
+    ``k``: candidates verified in ``cf``; ``num_ranked``: descriptor candidates kept per query
     (Recall@N depth, >= ``k``); ``threshold``: accept a loop when its score >= threshold;
     ``chunk``: pairs per verification call in ``exhaustive``; ``storage``: dtype of the stored
     overlap entries (``float32``, ``bfloat16``, ``int8``; see :mod:`c2f_jax.compact`);
@@ -238,6 +261,12 @@ class RecognizerConfig:
             raise ValueError(f"aligned_top must be >= 0 (0: all), got {self.aligned_top}")
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"storage must be one of {STORAGE_FORMATS}, got {self.storage!r}")
+
+    @classmethod
+    def paper(cls, **changes) -> RecognizerConfig:
+        """The paper's recognizer (:data:`PAPER`: one view of the query, selected by its
+        descriptor alone and verified by tau alone), with ``changes`` on top."""
+        return cls(**{**PAPER, **changes})
 
     @property
     def selects_oblique(self) -> bool:

@@ -284,3 +284,11 @@ def test_every_recognizer_option_of_an_evaluation_reaches_the_recognizer():
     for name in shared:
         want = changed.get(name, getattr(evaluation.EvalConfig, name))
         assert getattr(got, name) == want, name
+
+
+def test_a_paper_evaluation_runs_the_papers_recognizer():
+    from c2f_jax.pipeline import RecognizerConfig
+
+    got = evaluation.recognizer_config(evaluation.EvalConfig.paper(k=7), num_scans=100)
+    assert got == dataclasses.replace(RecognizerConfig.paper(k=7), num_ranked=got.num_ranked)
+    assert got != dataclasses.replace(RecognizerConfig(k=7), num_ranked=got.num_ranked)

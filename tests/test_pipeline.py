@@ -37,22 +37,8 @@ def toy():
 @functools.lru_cache
 def online(mode: str, storage: str = "float32"):
     net, params = tiny_network()
-    cfg = RecognizerConfig(
-        mode=mode,
-        k=4,
-        num_ranked=6,
-        exclude=EXCLUDE,
-        threshold=0.5,
-        chunk=8,
-        storage=storage,
-        verify_turns=1,  # the paper: the query as it is
-        describe_turns=1,
-        select_turns=1,
-        shifts=(),
-        verify_shifts=(),
-        oblique=(),
-        tie_margin=0.0,
-        context_weight=0.0,
+    cfg = _RecognizerConfig.paper(
+        mode=mode, k=4, num_ranked=6, exclude=EXCLUDE, threshold=0.5, chunk=8, storage=storage
     )
     rec = PlaceRecognizer(net, params, cfg)
     return rec, [rec.process(scan) for scan in toy()[1]]
@@ -212,6 +198,26 @@ def test_bad_config():
     assert not _RecognizerConfig(aligned_weight=0.0).reverifies_aligned
 
 
+def test_paper_config_turns_every_addition_off():
+    """The paper's recognizer describes and verifies the query as it is, selects by the
+    descriptor alone and ranks by tau alone; options given on top are kept."""
+    uses = ("aligns", "breaks_ties", "reverifies_aligned", "fuses_context", "reranks_context")
+    uses += ("uses_context", "selects_oblique")
+    assert all(getattr(_RecognizerConfig(), name) for name in uses)
+    paper = _RecognizerConfig.paper()
+    assert not any(getattr(paper, name) for name in uses)
+    net, params = tiny_network()
+    assert len(PlaceRecognizer(net, params, paper).view_headings) == 1
+    assert len(PlaceRecognizer(net, params, _RecognizerConfig()).view_headings) == 10
+    changed = _RecognizerConfig.paper(k=7, oblique=(45.0,))
+    assert (changed.k, changed.oblique, changed.shifts, changed.aligned_weight) == (
+        7,
+        (45.0,),
+        (),
+        0.0,
+    )
+
+
 @pytest.mark.parametrize(
     "turns, verify_turns, describe_turns", [(2, 2, 1), (2, 1, 1), (1, 2, 1), (1, 1, 2), (1, 2, 4)]
 )
@@ -224,19 +230,13 @@ def test_turned_views_in_the_pipeline(turns, verify_turns, describe_turns):
     net = Network(net.config.replace(descriptor=desc))
     params = net.init(jax.random.key(0))
     scans = toy()[1][:24]
-    cfg = RecognizerConfig(
+    cfg = _RecognizerConfig.paper(
         mode="cf",
         k=3,
         num_ranked=3,
         exclude=4,
         verify_turns=verify_turns,
         describe_turns=describe_turns,
-        select_turns=1,
-        shifts=(),
-        verify_shifts=(),
-        oblique=(),
-        tie_margin=0.0,
-        context_weight=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     results = [rec.process(s) for s in scans]
@@ -300,14 +300,7 @@ def test_summed_turns_make_the_descriptor_invariant_to_those_turns(describe_turn
         rec = PlaceRecognizer(
             net,
             params,
-            RecognizerConfig(
-                verify_turns=1,
-                describe_turns=turns,
-                select_turns=1,
-                shifts=(),
-                verify_shifts=(),
-                oblique=(),
-            ),
+            _RecognizerConfig.paper(describe_turns=turns),
         )
         return np.asarray(rec.embed(cloud)[1])
 
@@ -323,20 +316,14 @@ def test_union_verifies_the_top_k_of_both_descriptors(select_turns):
     descriptor summed over 2 views; both are verified in one call."""
     net, params = tiny_network()
     k, penalty = 3, 0.05
-    cfg = RecognizerConfig(
+    cfg = _RecognizerConfig.paper(
         mode="cf",
         k=k,
         num_ranked=6,
         exclude=EXCLUDE,
-        verify_turns=1,
         union_turns=2,
         select_turns=select_turns,
         turn_penalty=penalty,
-        shifts=(),
-        verify_shifts=(),
-        oblique=(),
-        tie_margin=0.0,
-        context_weight=0.0,
     )
     rec = PlaceRecognizer(net, params, cfg)
     scans = toy()[1]

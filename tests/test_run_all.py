@@ -11,6 +11,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 import run_all  # noqa: E402
 
+from c2f_jax.recognizer_config import PAPER, RecognizerConfig  # noqa: E402
+
 
 def _args(tmp_path: Path, **changes) -> argparse.Namespace:
     base = dict(
@@ -131,3 +133,19 @@ def test_select_oblique_option_parses_true_and_false():
     assert parser.parse_args(["--select-oblique", "yes"]).select_oblique is True
     with pytest.raises(SystemExit):
         parser.parse_args(["--select-oblique", "maybe"])
+
+
+def test_paper_option_turns_every_addition_off_under_the_options_given():
+    parser = argparse.ArgumentParser()
+    run_all.add_turn_options(parser)
+    defaults = run_all.parse_turn_options(parser, [])
+    assert run_all.turn_settings(defaults) == {
+        name: getattr(RecognizerConfig(), name) for name in run_all.TURN_OPTIONS
+    }
+    paper = run_all.turn_settings(run_all.parse_turn_options(parser, ["--paper"]))
+    assert paper == {**run_all.turn_settings(defaults), **PAPER}
+    given = run_all.parse_turn_options(parser, ["--paper", "--oblique=45", "--tie-margin=0.1"])
+    assert (given.oblique, given.tie_margin, given.shifts) == ((45.0,), 0.1, ())
+    assert run_all.turn_settings(run_all.parse_turn_options(parser, [])) == run_all.turn_settings(
+        defaults
+    )
