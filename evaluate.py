@@ -46,7 +46,7 @@ flags.DEFINE_bool(
     "paper",
     False,
     "The paper's recognizer: every addition of this project off (RecognizerConfig.paper); the "
-    "options below, where given, apply on top.",
+    "recognizer options given beside it apply on top.",
 )
 flags.DEFINE_integer(
     "verify_turns",

@@ -137,7 +137,7 @@ def add_turn_options(parser: argparse.ArgumentParser) -> None:
         "--paper",
         action="store_true",
         help="the paper's recognizer: every addition of this project off (RecognizerConfig."
-        "paper); the options above, where given, apply on top",
+        "paper); the recognizer options given beside it apply on top",
     )
     for name, text in TURN_OPTIONS.items():
         flag = "--" + name.replace("_", "-")
