@@ -167,8 +167,9 @@ class RecognizerConfig:
     ranks, is fused with Scan Context, tie-broken and accepted as tau is, and is the result's
     ``taus``. ``aligned_top`` (default 0: every verified candidate): only that many
     candidates, the first by the score that ranks them (tau, minus ``context_weight`` x Scan
-    Context distance when fused), are re-verified; the others keep their tau. It keeps the structure images (as the tie-break does) and costs, per query, one
-    voxelization, encoder pass and pair verification per re-verified candidate.
+    Context distance when fused), are re-verified; the others keep their tau. It keeps the
+    structure images (as the tie-break does) and costs, per query, one voxelization, encoder
+    pass and pair verification per re-verified candidate.
     """
 
     mode: str = "cf"
