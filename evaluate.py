@@ -6,7 +6,9 @@
     python evaluate.py --mode=exhaustive --limit=300     # overlap against every database scan
 
 Writes ``<out>/<run>/`` (+ ``<out>/latest``): metrics.json, config.json, closures.csv,
-runtime.csv, rankings.npz, plots, summary.txt; prints the summary table.
+runtime.csv, rankings.npz, plots, summary.txt; prints the summary table. A long run keeps a
+journal in ``<out>/.journal/`` every ``--journal_every`` seconds: stopped, the same command
+goes on from its last save.
 """
 
 import dataclasses
@@ -205,6 +207,12 @@ flags.DEFINE_bool("plots", True, "Write the PNG figures.")
 flags.DEFINE_bool("scan_context", True, "Also run the Scan Context baseline (needs poses).")
 flags.DEFINE_bool(
     "save_map", False, "Also save the database as map.npz in the run folder (PlaceRecognizer.load)."
+)
+flags.DEFINE_float(
+    "journal_every",
+    600.0,
+    "Seconds between saves of the pass to <out>/.journal/: a run stopped and started again with "
+    "the same flags goes on from the last save. 0: no journal.",
 )
 
 

@@ -7,6 +7,9 @@ results folder with :mod:`c2f_jax.report`::
 
     <out>/<sequence name>-<mode>-<YYYYmmdd-HHMMSS>/   (+ <out>/latest -> it)
       config.json  metrics.json  closures.csv  runtime.csv  rankings.npz  summary.txt  *.png
+
+A long pass keeps a journal in ``<out>/.journal/`` (:mod:`c2f_jax.run_journal`): stopped and
+started again with the same settings, it goes on from its last save.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from c2f_jax.pipeline import (
     descriptor_similarity,
 )
 from c2f_jax.recognizer_config import PAPER
+from c2f_jax.run_journal import JournalError, Progress, RunJournal, run_key
 
 DEMO_TRAJECTORY = "07"
 DEFAULT_SEQUENCE = {"sim": DEMO_TRAJECTORY, "kitti": "00", "kitti360": "0009", "folder": None}
@@ -120,6 +124,7 @@ class EvalConfig:
     progress: bool = True
     scan_context: bool = True
     save_map: bool = False
+    journal_every: float = 600.0
 
     @classmethod
     def paper(cls, **changes) -> EvalConfig:
@@ -182,20 +187,38 @@ def run_sequence(
     progress: bool = True,
     observers: tuple = (),
     queries: np.ndarray | None = None,
+    journal: RunJournal | None = None,
 ) -> RunRecord:
     """Stream every scan of ``sequence`` through ``recognizer.process`` in order.
 
     Each of ``observers`` (callables) also sees every scan, e.g. to describe it for a baseline.
     ``queries`` ``[N]`` bool: only these scans are searched (the others are only inserted, and
-    have no result), e.g. the queries with a revisit when only Recall is wanted.
+    have no result), e.g. the queries with a revisit when only Recall is wanted. ``journal``:
+    saved to as it goes and, when it holds a save, resumed from it (``recognizer`` empty; the
+    observers then need ``journal_state`` / ``restore_journal_state``).
     """
-    results, load = [], np.zeros(len(sequence))
-    closures = 0
-    bar = tqdm(range(len(sequence)), desc=f"{sequence.name}", unit="scan", disable=not progress)
+    results, load, start = [], np.zeros(len(sequence)), 0
+    restored = journal.restore(recognizer, observers) if journal is not None else None
+    if restored is not None:
+        if len(restored.load_seconds) != len(sequence):
+            raise JournalError(
+                f"{journal.folder}: the journal of a sequence of {len(restored.load_seconds)} "
+                f"scans, {sequence.name} has {len(sequence)}"
+            )
+        results, load, start = list(restored.results), restored.load_seconds, restored.next
+    closures = sum(r.accepted for r in results)
+    bar = tqdm(
+        range(start, len(sequence)),
+        desc=f"{sequence.name}",
+        unit="scan",
+        initial=start,
+        total=len(sequence),
+        disable=not progress,
+    )
     for i in bar:
-        start = time.perf_counter()
+        begin = time.perf_counter()
         scan = sequence[i]
-        load[i] = time.perf_counter() - start
+        load[i] = time.perf_counter() - begin
         searched = queries is None or bool(queries[i])
         result = recognizer.process(scan) if searched else recognizer.add(scan)
         for observe in observers:
@@ -205,6 +228,8 @@ def run_sequence(
             results.append(result)
         if i % 10 == 0:
             bar.set_postfix(closures=closures, refresh=False)
+        if journal is not None and journal.due() and i + 1 < len(sequence):
+            journal.save(recognizer, Progress(i + 1, results, load), observers)
     return RunRecord(sequence.name, results, recognizer.descriptors, load, recognizer.config)
 
 
@@ -227,6 +252,12 @@ class ScanContextBaseline:
         start = time.perf_counter()
         self.descriptors.append(self._sc.scan_context(scan.points, self.config))
         self.seconds.append(time.perf_counter() - start)
+
+    def journal_state(self) -> tuple[list[np.ndarray], list[float]]:
+        return self.descriptors, self.seconds
+
+    def restore_journal_state(self, state: tuple[list[np.ndarray], list[float]]) -> None:
+        self.descriptors, self.seconds = list(state[0]), list(state[1])
 
     def metrics(self, positions_2d: np.ndarray, radius: float) -> dict[str, Any]:
         start = time.perf_counter()
@@ -498,6 +529,23 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
     )
 
 
+# settings that change what a pass computes neither: where it writes, how it shows progress
+_UNJOURNALED = ("out", "plots", "progress", "focus_query", "save_map", "journal_every")
+
+
+def run_journal(config: EvalConfig, sequence, params) -> RunJournal | None:
+    """The journal of this pass (``None`` with ``journal_every=0``), keyed by the settings,
+    the sequence and the weights."""
+    if config.journal_every <= 0:
+        return None
+    from c2f_jax.maps import params_fingerprint
+
+    settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in _UNJOURNALED}
+    key = run_key(settings, sequence.name, len(sequence), params_fingerprint(params))
+    name = f"{sequence.name}-{config.mode}-{key}".replace("/", "_")
+    return RunJournal(Path(config.out).expanduser() / ".journal" / name, key, config.journal_every)
+
+
 # --- the whole run -----------------------------------------------------------------------------
 
 
@@ -520,7 +568,9 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
     has_poses = sequence.positions_2d is not None
     baseline = ScanContextBaseline(config.exclude) if config.scan_context and has_poses else None
     recognizer = PlaceRecognizer(net, params, rec_config)
-    record = run_sequence(recognizer, sequence, config.progress, (baseline,) if baseline else ())
+    observers = (baseline,) if baseline else ()
+    journal = run_journal(config, sequence, params)
+    record = run_sequence(recognizer, sequence, config.progress, observers, journal=journal)
     result: dict[str, Any] = {"metrics": None, "runtime": runtime_table(record)}
     result["closures"] = int(sum(r.accepted for r in record.results))
     if not has_poses:
@@ -548,4 +598,6 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
     folder = write_results(config, record, sequence, net.config, result)
     if config.save_map:
         recognizer.save(folder / "map.npz")
+    if journal is not None:
+        journal.clear()
     return folder, result

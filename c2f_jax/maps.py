@@ -10,7 +10,9 @@ Context, summed-turn descriptor), the recognizer config and a fingerprint of the
 Loading refuses, naming the file, a map built with other weights or another model config, and
 a config that needs keys the map does not hold; keys it does not need are dropped. Saving
 writes a temporary file beside the target and renames it, so a process killed mid-save leaves
-the previous map whole. After loading, ``process`` appends the new scans after the map's rows
+the previous map whole. A map may also be saved in parts (``save_map(..., start=n)``: the rows
+from ``n`` on) and loaded from the list of them, as a resumable evaluation journals its
+database (:mod:`c2f_jax.run_journal`). After loading, ``process`` appends the new scans after the map's rows
 (their indices continue from ``len(map)``).
 """
 
@@ -22,6 +24,7 @@ import json
 import os
 import tempfile
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -66,22 +69,26 @@ def _to_file(array: np.ndarray) -> np.ndarray:
     return array
 
 
-def save_map(recognizer: PlaceRecognizer, path: str | os.PathLike) -> Path:
-    """Write the database of ``recognizer`` (all ``len(recognizer)`` scans) to ``path``."""
+def save_map(recognizer: PlaceRecognizer, path: str | os.PathLike, start: int = 0) -> Path:
+    """Write the database of ``recognizer`` to ``path``: its scans ``[start, len(recognizer))``
+    (``start > 0``: one part of a map whose earlier rows are in other files, :func:`load_map`)."""
     path = Path(path)
     store = recognizer._store
     if store.data is None:
         raise MapError(f"{path}: the recognizer holds no scans; add some before saving a map")
+    if not 0 <= start < store.size:
+        raise MapError(f"{path}: no scans from row {start} (the recognizer holds {store.size})")
     arrays, dtypes = {}, {}
     for key, rows in store.data.items():
         leaves = jax.tree.leaves(rows)
         for name, leaf in zip(_leaf_names(key, len(leaves)), leaves, strict=True):
-            array = np.asarray(leaf[: store.size])
+            array = np.asarray(leaf[start : store.size])
             dtypes[name] = str(array.dtype)
             arrays[name] = _to_file(array)
     meta = {
         "format": FORMAT,
-        "size": store.size,
+        "start": start,
+        "size": store.size - start,
         "model": recognizer.model_config.name,
         "params": params_fingerprint(recognizer.params),
         "recognizer": dataclasses.asdict(recognizer.config),
@@ -102,12 +109,14 @@ def save_map(recognizer: PlaceRecognizer, path: str | os.PathLike) -> Path:
     return path
 
 
-def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+def _read(path: Path, meta_only: bool = False) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The record and (unless ``meta_only``) the arrays of one map file, checked."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such map file")
     try:
         with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
+            names = ["meta"] if meta_only else data.files
+            arrays = {name: data[name] for name in names}
         meta = json.loads(str(arrays.pop("meta")))
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as err:
         raise MapError(f"{path}: not a readable c2f-jax map ({type(err).__name__}: {err})") from err
@@ -142,27 +151,76 @@ def _template(recognizer: PlaceRecognizer) -> dict[str, Any]:
     return recognizer._store.data
 
 
+def _read_parts(paths: list[Path]) -> tuple[Path, dict[str, Any], dict[str, np.ndarray]]:
+    """One map from consecutive parts (each saved from the row where the previous one ends):
+    the first part's path and record, and the parts' rows concatenated."""
+    first, meta, arrays = paths[0], *_read(paths[0])
+    if meta.get("start", 0) != 0:
+        raise MapError(
+            f"{first}: a map part from row {meta['start']}; load the parts before it too"
+        )
+    parts = [arrays]
+    for path in paths[1:]:
+        part_meta, part = _read(path)
+        expected = meta["size"]
+        if part_meta.get("start", 0) != expected:
+            raise MapError(
+                f"{path}: a map part from row {part_meta.get('start', 0)}, but the parts before "
+                f"it end at row {expected}"
+            )
+        same = ("model", "params", "recognizer", "dtypes")
+        if any(part_meta[key] != meta[key] for key in same) or set(part) != set(arrays):
+            raise MapError(f"{path}: a part of another map than {first} (weights or config differ)")
+        meta = {**meta, "size": expected + part_meta["size"]}
+        parts.append(part)
+    if len(parts) > 1:
+        arrays = {name: np.concatenate([p[name] for p in parts]) for name in arrays}
+    return first, meta, arrays
+
+
 def load_map(
-    path: str | os.PathLike, network, params, config: RecognizerConfig | None = None
+    path: str | os.PathLike | Sequence[str | os.PathLike],
+    network,
+    params,
+    config: RecognizerConfig | None = None,
 ) -> PlaceRecognizer:
     """A :class:`~c2f_jax.pipeline.PlaceRecognizer` of ``network`` / ``params`` holding the map
-    at ``path``; ``config``: the saved recognizer config if ``None``."""
+    at ``path`` (or in the consecutive parts ``[path, ...]``); ``config``: the saved recognizer
+    config if ``None``."""
     from c2f_jax.pipeline import PlaceRecognizer
 
-    path = Path(path)
-    meta, arrays = _read(path)
-    if meta["model"] != network.config.name:
-        raise MapError(
-            f"{path}: built with model config {meta['model']!r}, not {network.config.name!r}"
-        )
-    fingerprint = params_fingerprint(params)
+    paths = _as_paths(path)
+    if config is None:
+        config = _config(paths[0], _read(paths[0], meta_only=True)[0]["recognizer"])
+    return fill_map(PlaceRecognizer(network, params, config), paths)
+
+
+def _as_paths(path) -> list[Path]:
+    paths = [Path(path)] if isinstance(path, str | os.PathLike) else [Path(p) for p in path]
+    if not paths:
+        raise MapError("no map file given")
+    return paths
+
+
+def fill_map(
+    recognizer: PlaceRecognizer, path: str | os.PathLike | Sequence[str | os.PathLike]
+) -> PlaceRecognizer:
+    """Fill the empty ``recognizer`` with the map at ``path`` (or its consecutive parts);
+    returns it. Refuses, naming the file, a map of other weights or keys this config lacks."""
+    paths = _as_paths(path)
+    path, meta, arrays = _read_parts(paths)
+    if len(recognizer):
+        raise MapError(f"{path}: the recognizer already holds {len(recognizer)} scans")
+    network_name = recognizer.model_config.name
+    if meta["model"] != network_name:
+        raise MapError(f"{path}: built with model config {meta['model']!r}, not {network_name!r}")
+    fingerprint = params_fingerprint(recognizer.params)
     if meta["params"] != fingerprint:
         raise MapError(
             f"{path}: built with other weights (fingerprint {meta['params']}, these "
             f"{fingerprint}); rebuild the map with these weights"
         )
-    config = _config(path, meta["recognizer"]) if config is None else config
-    recognizer = PlaceRecognizer(network, params, config)
+    config = recognizer.config
     templates = _template(recognizer)
     built = _differences(meta["recognizer"], config)
     saved = {name.split("/")[1] for name in arrays}

@@ -1,5 +1,6 @@
 """Maps: a saved database answers as the recognizer that built it; wrong weights, configs and
-files are refused by name; an interrupted save keeps the previous map."""
+files are refused by name; an interrupted save keeps the previous map; a map in parts loads as
+the whole."""
 
 import functools
 import json
@@ -62,6 +63,32 @@ def test_a_config_that_needs_fewer_keys_drops_the_others(tmp_path):
     loaded = PlaceRecognizer.load(path, net, params, config(**BARE))
     assert set(loaded._store.data) == {"desc", "entry"}
     assert_same_answers(built(**BARE), loaded)
+
+
+def test_a_map_saved_in_parts_loads_as_the_whole(tmp_path):
+    net, params = tiny_network()
+    rec = PlaceRecognizer(net, params, config())
+    parts = []
+    for i, scan in enumerate(scans()[:MAPPED]):
+        rec.process(scan)
+        if i + 1 in (7, 20, MAPPED):
+            start = 0 if not parts else int(parts[-1].stem.split("-")[1])
+            parts.append(maps.save_map(rec, tmp_path / f"part-{i + 1}.npz", start=start))
+    loaded = PlaceRecognizer.load(parts, net, params)
+    assert len(loaded) == MAPPED and loaded.config == rec.config
+    assert_same_answers(built(), loaded)
+    with pytest.raises(maps.MapError, match=r"part-30\.npz: a map part from row 20, but the parts"):
+        PlaceRecognizer.load([parts[0], parts[2]], net, params)
+    with pytest.raises(maps.MapError, match=r"part-20\.npz: a map part from row 7; load the"):
+        PlaceRecognizer.load(parts[1:], net, params)
+    with pytest.raises(maps.MapError, match=r"part-30\.npz: no scans from row 30"):
+        maps.save_map(rec, parts[2], start=MAPPED)
+    other = PlaceRecognizer(net, params, config(**BARE))
+    for scan in scans()[:MAPPED]:
+        other.add(scan)
+    foreign = maps.save_map(other, tmp_path / "foreign.npz", start=7)
+    with pytest.raises(maps.MapError, match=r"foreign\.npz: a part of another map than .*part-7"):
+        PlaceRecognizer.load([parts[0], foreign], net, params)
 
 
 def test_a_config_that_needs_keys_the_map_lacks_is_refused(tmp_path):
