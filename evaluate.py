@@ -238,6 +238,8 @@ def main(argv):
     except (ValueError, FileNotFoundError, ImportError) as err:
         sys.exit(f"evaluate.py: {err}")
     print(summary_table(folder.name, result, result["runtime"]))
+    if result["resumed_at"]:
+        print(f"resumed from its journal at scan {result['resumed_at']}")
     print(f"results: {folder}")
     if config.save_map:
         print(f"map: {folder / 'map.npz'} (c2f_jax.PlaceRecognizer.load reads it)")

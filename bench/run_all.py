@@ -272,7 +272,8 @@ def evaluate_sequence(args, checkpoint: str, model: str | None, seq: str) -> dic
         "key": key,
         "folder": str(folder),
         "scans": json.loads((folder / "config.json").read_text())["sequence"]["scans"],
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": time.perf_counter() - t0 + result["resumed_s"],
+        "resumed_at": result["resumed_at"],
         "metrics": dict(result["metrics"] or {}),
         "runtime": result["runtime"],
     }

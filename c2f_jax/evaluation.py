@@ -144,13 +144,18 @@ class EvalConfig:
 
 @dataclass
 class RunRecord:
-    """Per-scan outputs of one pass: query results, descriptors ``[N, D]``, load seconds ``[N]``."""
+    """Per-scan outputs of one pass: query results, descriptors ``[N, D]``, load seconds ``[N]``;
+    ``seconds``: its wall time (over every leg when resumed), ``resumed_at``: the scan it was
+    resumed from (0: run whole) and ``resumed_seconds`` the wall time of the legs before."""
 
     name: str
     results: list[QueryResult]
     descriptors: np.ndarray
     load_seconds: np.ndarray
     recognizer: RecognizerConfig
+    seconds: float = 0.0
+    resumed_at: int = 0
+    resumed_seconds: float = 0.0
 
     @property
     def answered(self) -> list[QueryResult]:
@@ -197,7 +202,7 @@ def run_sequence(
     saved to as it goes and, when it holds a save, resumed from it (``recognizer`` empty; the
     observers then need ``journal_state`` / ``restore_journal_state``).
     """
-    results, load, start = [], np.zeros(len(sequence)), 0
+    results, load, start, before = [], np.zeros(len(sequence)), 0, 0.0
     restored = journal.restore(recognizer, observers) if journal is not None else None
     if restored is not None:
         if len(restored.load_seconds) != len(sequence):
@@ -206,6 +211,8 @@ def run_sequence(
                 f"scans, {sequence.name} has {len(sequence)}"
             )
         results, load, start = list(restored.results), restored.load_seconds, restored.next
+        before = restored.seconds
+    began = time.perf_counter()
     closures = sum(r.accepted for r in results)
     bar = tqdm(
         range(start, len(sequence)),
@@ -216,9 +223,9 @@ def run_sequence(
         disable=not progress,
     )
     for i in bar:
-        begin = time.perf_counter()
+        loading = time.perf_counter()
         scan = sequence[i]
-        load[i] = time.perf_counter() - begin
+        load[i] = time.perf_counter() - loading
         searched = queries is None or bool(queries[i])
         result = recognizer.process(scan) if searched else recognizer.add(scan)
         for observe in observers:
@@ -229,8 +236,12 @@ def run_sequence(
         if i % 10 == 0:
             bar.set_postfix(closures=closures, refresh=False)
         if journal is not None and journal.due() and i + 1 < len(sequence):
-            journal.save(recognizer, Progress(i + 1, results, load), observers)
-    return RunRecord(sequence.name, results, recognizer.descriptors, load, recognizer.config)
+            seconds = before + time.perf_counter() - began
+            journal.save(recognizer, Progress(i + 1, results, load, seconds), observers)
+    seconds = before + time.perf_counter() - began
+    descriptors = recognizer.descriptors
+    config = recognizer.config
+    return RunRecord(sequence.name, results, descriptors, load, config, seconds, start, before)
 
 
 class ScanContextBaseline:
@@ -553,7 +564,9 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
     """Load (unless ``sequence`` is given: then strided / cut as asked), run, judge and write one
     evaluation.
 
-    Returns the results folder and ``{"metrics": ... or None, "runtime": [...], "closures": n}``.
+    Returns the results folder and ``{"metrics": ... or None, "runtime": [...], "closures": n,
+    "pass_s": the pass's wall seconds, "resumed_at": its first scan this time (0: all),
+    "resumed_s": the seconds of its earlier legs}``.
     """
     if sequence is None:
         config = config.resolved()
@@ -572,6 +585,8 @@ def evaluate(config: EvalConfig, sequence=None) -> tuple[Path, dict[str, Any]]:
     journal = run_journal(config, sequence, params)
     record = run_sequence(recognizer, sequence, config.progress, observers, journal=journal)
     result: dict[str, Any] = {"metrics": None, "runtime": runtime_table(record)}
+    result["pass_s"], result["resumed_at"] = record.seconds, record.resumed_at
+    result["resumed_s"] = record.resumed_seconds
     result["closures"] = int(sum(r.accepted for r in record.results))
     if not has_poses:
         warnings.warn(

@@ -45,12 +45,13 @@ def run_key(*parts: Any) -> str:
 
 @dataclasses.dataclass
 class Progress:
-    """What a pass has produced before scan ``next``: its ``results`` (a list) and
-    ``load_seconds`` ``[N]``."""
+    """What a pass has produced before scan ``next``: its ``results`` (a list),
+    ``load_seconds`` ``[N]`` and ``seconds``, its wall time so far."""
 
     next: int
     results: list
     load_seconds: np.ndarray
+    seconds: float = 0.0
 
 
 class RunJournal:

@@ -81,6 +81,8 @@ def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path, whole):
     resumed = run(tmp_path, rest)
     assert rest.loaded == list(range(31, len(SEQUENCE)))  # the scans after the last save
     assert_same_run(whole, resumed)
+    assert resumed[1]["resumed_at"] == 31 and whole[1]["resumed_at"] == 0
+    assert resumed[1]["pass_s"] > resumed[1]["resumed_s"] > 0
     assert journals(tmp_path) == []  # written results, then the journal removed
 
 
