@@ -237,6 +237,9 @@ def main(argv):
         folder, result = evaluate(config)
     except (ValueError, FileNotFoundError, ImportError) as err:
         sys.exit(f"evaluate.py: {err}")
+    except KeyboardInterrupt:
+        resumes = f"; the same command resumes from {config.out}/.journal/"
+        sys.exit(f"evaluate.py: stopped{resumes if config.journal_every > 0 else ''}")
     print(summary_table(folder.name, result, result["runtime"]))
     if result["resumed_at"]:
         print(f"resumed from its journal at scan {result['resumed_at']}")

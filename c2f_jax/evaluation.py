@@ -212,6 +212,8 @@ def run_sequence(
             )
         results, load, start = list(restored.results), restored.load_seconds, restored.next
         before = restored.seconds
+        if progress:
+            tqdm.write(f"{sequence.name}: resumed at scan {start} from {journal.folder}")
     began = time.perf_counter()
     closures = sum(r.accepted for r in results)
     bar = tqdm(

@@ -19,7 +19,6 @@ import json
 import os
 import pickle
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from c2f_jax import maps
+from c2f_jax.datasets.io import atomic_write_bytes
 
 FORMAT = "c2f-jax-run-journal/1"
 STATE = "state.pkl"
@@ -71,10 +71,13 @@ class RunJournal:
 
     def restore(self, recognizer, observers: tuple = ()) -> Progress | None:
         """Fill the empty ``recognizer`` and ``observers`` from the last save; ``None`` (and
-        nothing changed) without one."""
+        nothing changed) without one. Starts the clock of :meth:`due`."""
         path = self.folder / STATE
+        self._last = time.monotonic()
         if not path.is_file():
             return None
+        for leftover in self.folder.glob(".*.tmp"):  # from a save killed midway
+            leftover.unlink()
         try:
             with path.open("rb") as f:
                 state = pickle.load(f)
@@ -122,16 +125,7 @@ class RunJournal:
             "progress": progress,
             "observers": [observer.journal_state() for observer in observers],
         }
-        fd, tmp = tempfile.mkstemp(prefix=f".{STATE}.", suffix=".tmp", dir=self.folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.folder / STATE)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(self.folder / STATE, pickle.dumps(state, pickle.HIGHEST_PROTOCOL))
         for stale in self.folder.glob("rows-*.npz"):
             if stale.name not in self._parts:
                 stale.unlink()

@@ -3,6 +3,7 @@ save cut short leaves the last whole one; a journal of another run is refused by
 
 import json
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,23 +88,25 @@ def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path, whole):
 
 
 def test_a_save_cut_short_leaves_the_last_whole_one(tmp_path, whole, monkeypatch):
-    real_dump, calls = pickle.dump, []
+    import c2f_jax.datasets.io as io
 
-    def killed_on_the_twentieth(state, f, protocol=None):
-        calls.append(1)
-        if len(calls) == 20:
-            f.write(b"half a state")
-            raise KeyboardInterrupt
-        real_dump(state, f, protocol=protocol)
+    real_replace, states = io.os.replace, []
 
-    monkeypatch.setattr(run_journal.pickle, "dump", killed_on_the_twentieth)
+    def killed_before_the_twentieth_state_lands(src, dst):
+        if Path(dst).name == run_journal.STATE:
+            states.append(dst)
+            if len(states) == 20:  # its temporary file written whole, not yet renamed
+                raise KeyboardInterrupt
+        real_replace(src, dst)
+
+    monkeypatch.setattr(io.os, "replace", killed_before_the_twentieth_state_lands)
     with pytest.raises(KeyboardInterrupt):
         run(tmp_path)
+    monkeypatch.setattr(io.os, "replace", real_replace)
     (journal,) = journals(tmp_path)
     assert sorted(p.name for p in journal.iterdir() if not p.name.startswith("rows-")) == [
         run_journal.STATE
     ]  # no temporary file left
-    monkeypatch.setattr(run_journal.pickle, "dump", real_dump)
     with (journal / run_journal.STATE).open("rb") as f:
         assert pickle.load(f)["progress"].next == 19
     rest = Watched()
@@ -123,8 +126,10 @@ def test_a_journal_of_another_run_or_a_damaged_one_is_refused_by_name(tmp_path):
     assert len(empty) == 0
     with pytest.raises(run_journal.JournalError, match=r"state of 0 observers, this run has 1"):
         run_journal.RunJournal(tmp_path / "j", key="mine").restore(empty, (object(),))
+    leftover = tmp_path / "j" / ".rows-0000001-0000002.npz.x1.tmp"  # a save killed midway
+    leftover.write_bytes(b"half a part")
     assert run_journal.RunJournal(tmp_path / "j", key="mine").restore(empty).next == 1
-    assert len(empty) == 1
+    assert len(empty) == 1 and not leftover.exists()
     (tmp_path / "j" / run_journal.STATE).write_bytes(b"\x80not a pickle")
     with pytest.raises(run_journal.JournalError, match=r"j/state\.pkl: not a readable run journal"):
         run_journal.RunJournal(tmp_path / "j", key="mine").restore(PlaceRecognizer(net, params))
