@@ -8,7 +8,9 @@ save: the database rows added since (one part of a map, :mod:`c2f_jax.maps`) and
 them, the per-scan outputs so far (``state.pkl``, written beside and renamed over the old one,
 so a process killed at any moment leaves the last complete save whole). A pass started again
 with the same key reloads the parts, the outputs and the observers' state and goes on from the
-next scan; a journal of another key is refused, naming its folder.
+next scan; a journal of another key is refused, naming its folder. The key does not cover the
+code: after changing it, delete the journal. ``state.pkl`` is a pickle, a cache of this
+machine's own runs.
 """
 
 from __future__ import annotations
