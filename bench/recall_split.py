@@ -14,6 +14,10 @@ writes ``<out>/recall_split.json`` and, per sequence, ``<out>/runs/<name>/`` wit
 ``config.json`` and ``rankings.npz`` that ``bench/revisit_kinds.py`` reads:
 
     python bench/revisit_kinds.py <out>/runs/*
+
+Stopped and started again with the same arguments, it takes the sequences it finished from
+``<out>/done/`` and resumes the one it was in from its journal (``<out>/.journal/``;
+``--fresh``: everything again).
 """
 
 from __future__ import annotations
@@ -21,13 +25,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 from run_all import TURN_OPTIONS, add_turn_options, parse_turn_options
 
 from c2f_jax import metrics
+from c2f_jax.datasets.io import atomic_write_text
 from c2f_jax.evaluation import (
     EvalConfig,
     compute_metrics,
@@ -35,6 +39,7 @@ from c2f_jax.evaluation import (
     load_sequence,
     prerender_sim,
     recognizer_config,
+    run_journal,
     run_sequence,
 )
 from c2f_jax.paths import cache_dir
@@ -66,41 +71,87 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", default=None, help="default: <cache>/recall_split")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
     parser.add_argument(
+        "--fresh",
+        action="store_true",
+        help="run every sequence again (default: reuse the figures of a pass finished with "
+        "the same settings and weights, and resume a stopped one from its journal)",
+    )
+    parser.add_argument(
         "--render-workers", type=int, default=0, help="processes rendering missing scans (0: cores)"
     )
     return parse_turn_options(parser, argv)
 
 
 def sequence_recall(
-    config: EvalConfig, sequence=None, progress: bool = True, run_dir: Path | None = None
+    config: EvalConfig,
+    sequence=None,
+    progress: bool = True,
+    run_dir: Path | None = None,
+    resume_dir: Path | None = None,
 ) -> dict:
     """Recall figures of one sequence (``config`` as for ``evaluate``; ``sequence`` overrides
     loading), searching only the scans with a revisit; ``run_dir``: write the searched
-    queries' ``rankings.npz`` and the ``config.json`` there."""
+    queries' ``rankings.npz`` and the ``config.json`` there. ``resume_dir``: keep the pass's
+    journal there (``<resume_dir>/.journal/``, every ``config.journal_every`` s) and, when it
+    ends, its figures (``<resume_dir>/done/<journal>.json``), and take them from there if this
+    very pass (settings, sequence, weights) has finished before."""
     config = config.resolved()
     sequence = load_sequence(config) if sequence is None else sequence
     if sequence.positions_2d is None:
         raise ValueError(f"{sequence.name}: no poses, so no revisits to search")
     net, params = load_model(config)
+    journal, done = None, None
+    if resume_dir is not None:
+        kept = dataclasses.replace(config, out=str(resume_dir))
+        journal = run_journal(kept, sequence, params, "revisit queries")
+        if journal is not None:
+            done = Path(resume_dir) / "done" / f"{journal.folder.name}.json"
+            if done.is_file() and (run_dir is None or _written_by(run_dir, journal.key)):
+                print(f"{sequence.name}: the figures of this pass, finished before: {done}")
+                return _with_int_depths(json.loads(done.read_text()))
     recognizer = PlaceRecognizer(net, params, recognizer_config(config, len(sequence)))
     queries = metrics.revisits(sequence.positions_2d, config.exclude, config.radius)
-    start = time.perf_counter()
-    record = run_sequence(recognizer, sequence, progress, queries=queries)
+    record = run_sequence(recognizer, sequence, progress, queries=queries, journal=journal)
     out = compute_metrics(
         record, sequence.positions_2d, config.radius, precision=False, poses=sequence.poses
     )
-    out["scans"], out["wall_s"] = len(sequence), time.perf_counter() - start
+    out["scans"], out["wall_s"] = len(sequence), record.seconds
     if run_dir is not None:
-        write_rankings(run_dir, config, record)
+        write_rankings(run_dir, config, record, None if journal is None else journal.key)
+    if done is not None:
+        done.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(done, json.dumps(jsonable(out)))
+        journal.clear()
     return out
 
 
-def write_rankings(folder: Path, config: EvalConfig, record) -> None:
-    """``config.json`` (``{"eval": ..., "recognizer": ...}``) and ``rankings.npz`` (no descriptors)."""
+def _with_int_depths(tree):
+    """Figures read back from JSON with the integer keys of each ``recall_at_n`` again."""
+    if not isinstance(tree, dict):
+        return tree
+    return {
+        k: {int(n): r for n, r in v.items()} if k == "recall_at_n" else _with_int_depths(v)
+        for k, v in tree.items()
+    }
+
+
+def _written_by(folder: Path, key: str) -> bool:
+    """Whether ``folder`` holds the rankings of the pass named ``key``."""
+    try:
+        saved = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return saved.get("key") == key and (folder / "rankings.npz").is_file()
+
+
+def write_rankings(folder: Path, config: EvalConfig, record, key: str | None = None) -> None:
+    """``config.json`` (``{"eval": ..., "recognizer": ..., "key": the pass's journal key}``) and
+    ``rankings.npz`` (no descriptors)."""
     folder.mkdir(parents=True, exist_ok=True)
     saved = {
         "eval": dataclasses.asdict(config),
         "recognizer": dataclasses.asdict(record.recognizer),
+        "key": key,
     }
     (folder / "config.json").write_text(json.dumps(saved, indent=2, default=str))
     np.savez_compressed(folder / "rankings.npz", **record.stacked())
@@ -154,7 +205,10 @@ def main(argv=None) -> None:
         given = {name: getattr(args, name) for name in EVAL_FIELDS}
         config = EvalConfig(dataset="sim", sequence=seq, **given)
         prerender_sim(config, args.render_workers)
-        runs[seq] = sequence_recall(config, progress=args.progress, run_dir=out / "runs" / seq)
+        resume_dir = None if args.fresh else out
+        runs[seq] = sequence_recall(
+            config, progress=args.progress, run_dir=out / "runs" / seq, resume_dir=resume_dir
+        )
         print(f"{seq}: {runs[seq]['scans']} scans in {runs[seq]['wall_s']:.0f} s", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "recall_split.json").write_text(json.dumps(jsonable({"args": vars(args), "runs": runs})))

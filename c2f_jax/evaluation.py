@@ -546,15 +546,16 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
 _UNJOURNALED = ("out", "plots", "progress", "focus_query", "save_map", "journal_every")
 
 
-def run_journal(config: EvalConfig, sequence, params) -> RunJournal | None:
+def run_journal(config: EvalConfig, sequence, params, *what: str) -> RunJournal | None:
     """The journal of this pass (``None`` with ``journal_every=0``), keyed by the settings,
-    the sequence and the weights."""
+    the sequence, the weights and ``what`` else the caller's pass depends on (e.g. which
+    scans it searches)."""
     if config.journal_every <= 0:
         return None
     from c2f_jax.maps import params_fingerprint
 
     settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in _UNJOURNALED}
-    key = run_key(settings, sequence.name, len(sequence), params_fingerprint(params))
+    key = run_key(settings, sequence.name, len(sequence), params_fingerprint(params), *what)
     name = f"{sequence.name}-{config.mode}-{key}".replace("/", "_")
     return RunJournal(Path(config.out).expanduser() / ".journal" / name, key, config.journal_every)
 

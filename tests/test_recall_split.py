@@ -1,5 +1,6 @@
 """bench/recall_split.py: searching only the revisit queries gives the full run's Recall."""
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -101,3 +102,54 @@ def test_the_descriptor_alone_gives_the_same_ad_recall(tmp_path):
     row = recall_split.table({"toy": runs["ad"]}).splitlines()[2].split("|")[3:-1]
     assert row[0] == row[3] and row[2] == row[4]  # AD R@1, R@1% = the "CF" columns
     assert recall_split.parse(["--mode", "ad"]).mode == "ad"
+
+
+class Loads:
+    """``ToySequence()``, counting the scans loaded; stops (Ctrl-C) at scan ``stop_at``."""
+
+    def __init__(self, stop_at=None):
+        self.base, self.stop_at, self.loaded = ToySequence(), stop_at, 0
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def __getitem__(self, i):
+        if i == self.stop_at:
+            raise KeyboardInterrupt
+        self.loaded += 1
+        return self.base[i]
+
+
+def test_a_stopped_split_resumes_and_a_finished_pass_is_reused(tmp_path):
+    config = toy_eval_config(
+        tmp_path, plots=False, scan_context=False, journal_every=1e-9, **TURNED
+    )
+    runs, resume = tmp_path / "runs" / "toy", tmp_path / "split"
+
+    def split(sequence, cfg=config, resume_dir=resume):
+        with pytest.warns(UserWarning, match="untrained"):
+            return recall_split.sequence_recall(
+                cfg, sequence=sequence, progress=False, run_dir=runs, resume_dir=resume_dir
+            )
+
+    fresh = split(Loads(), resume_dir=None)
+    with pytest.raises(KeyboardInterrupt):
+        split(Loads(stop_at=40))
+    rest = Loads()
+    resumed = split(rest)
+    assert rest.loaded == len(rest) - 40  # from the journal's last save on
+    for key in ("ad", "cf"):
+        assert resumed[key] == fresh[key]
+    assert not list((resume / ".journal").iterdir())
+    again = Loads()
+    assert recall_split.table({"toy": split(again)}) == recall_split.table({"toy": resumed})
+    assert again.loaded == 0  # this very pass finished before: its figures, nothing run
+    other = Loads()
+    split(other, cfg=dataclasses.replace(config, k=3))
+    assert other.loaded == len(other)  # other settings: run afresh
+    first = Loads()
+    split(first)
+    assert first.loaded == len(first)  # its figures kept, but its rankings written over: again
