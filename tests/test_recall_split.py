@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toyseq import ToySequence, tiny_network, toy_eval_config
+from toyseq import ToySequence, WatchedSequence, tiny_network, toy_eval_config
 
 from c2f_jax import evaluation, metrics
 from c2f_jax.pipeline import PlaceRecognizer, RecognizerConfig
@@ -104,25 +104,6 @@ def test_the_descriptor_alone_gives_the_same_ad_recall(tmp_path):
     assert recall_split.parse(["--mode", "ad"]).mode == "ad"
 
 
-class Loads:
-    """``ToySequence()``, counting the scans loaded; stops (Ctrl-C) at scan ``stop_at``."""
-
-    def __init__(self, stop_at=None):
-        self.base, self.stop_at, self.loaded = ToySequence(), stop_at, 0
-
-    def __len__(self):
-        return len(self.base)
-
-    def __getattr__(self, name):
-        return getattr(self.base, name)
-
-    def __getitem__(self, i):
-        if i == self.stop_at:
-            raise KeyboardInterrupt
-        self.loaded += 1
-        return self.base[i]
-
-
 def test_a_stopped_split_resumes_and_a_finished_pass_is_reused(tmp_path):
     config = toy_eval_config(
         tmp_path, plots=False, scan_context=False, journal_every=1e-9, **TURNED
@@ -135,21 +116,21 @@ def test_a_stopped_split_resumes_and_a_finished_pass_is_reused(tmp_path):
                 cfg, sequence=sequence, progress=False, run_dir=runs, resume_dir=resume_dir
             )
 
-    fresh = split(Loads(), resume_dir=None)
+    fresh = split(WatchedSequence(ToySequence()), resume_dir=None)
     with pytest.raises(KeyboardInterrupt):
-        split(Loads(stop_at=40))
-    rest = Loads()
+        split(WatchedSequence(ToySequence(), stop_at=40))
+    rest = WatchedSequence(ToySequence())
     resumed = split(rest)
-    assert rest.loaded == len(rest) - 40  # from the journal's last save on
+    assert rest.loaded == list(range(40, len(rest)))  # from the journal's last save on
     for key in ("ad", "cf"):
         assert resumed[key] == fresh[key]
     assert not list((resume / ".journal").iterdir())
-    again = Loads()
+    again = WatchedSequence(ToySequence())
     assert recall_split.table({"toy": split(again)}) == recall_split.table({"toy": resumed})
-    assert again.loaded == 0  # this very pass finished before: its figures, nothing run
-    other = Loads()
+    assert again.loaded == []  # this very pass finished before: its figures, nothing run
+    other = WatchedSequence(ToySequence())
     split(other, cfg=dataclasses.replace(config, k=3))
-    assert other.loaded == len(other)  # other settings: run afresh
-    first = Loads()
+    assert len(other.loaded) == len(other)  # other settings: run afresh
+    first = WatchedSequence(ToySequence())
     split(first)
-    assert first.loaded == len(first)  # its figures kept, but its rankings written over: again
+    assert len(first.loaded) == len(first)  # its figures kept, but its rankings written over: again

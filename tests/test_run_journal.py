@@ -7,32 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toyseq import ToySequence, tiny_network, toy_eval_config
+from toyseq import ToySequence, WatchedSequence, tiny_network, toy_eval_config
 
 from c2f_jax import evaluation, run_journal
 from c2f_jax.pipeline import PlaceRecognizer
 
 SEQUENCE = ToySequence(laps=2, per_lap=24)
-
-
-class Watched:
-    """``SEQUENCE``, keeping the indices of the scans loaded, as if the process were stopped
-    (Ctrl-C) when loading scan ``stop_at``."""
-
-    def __init__(self, stop_at: int | None = None):
-        self.stop_at, self.loaded = stop_at, []
-
-    def __len__(self) -> int:
-        return len(SEQUENCE)
-
-    def __getattr__(self, name):
-        return getattr(SEQUENCE, name)
-
-    def __getitem__(self, i: int):
-        if i == self.stop_at:
-            raise KeyboardInterrupt
-        self.loaded.append(i)
-        return SEQUENCE[i]
 
 
 def run(out, sequence=SEQUENCE, **changes):
@@ -72,13 +52,13 @@ def whole(tmp_path_factory):
 
 def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path, whole):
     with pytest.raises(KeyboardInterrupt):
-        run(tmp_path, Watched(stop_at=31))
+        run(tmp_path, WatchedSequence(SEQUENCE, stop_at=31))
     (journal,) = journals(tmp_path)
     with (journal / run_journal.STATE).open("rb") as f:
         state = pickle.load(f)
     assert state["progress"].next == 31 and state["rows"] == 31
     assert len(state["parts"]) == 31  # one part per save: the rows added since the last
-    rest = Watched()
+    rest = WatchedSequence(SEQUENCE)
     resumed = run(tmp_path, rest)
     assert rest.loaded == list(range(31, len(SEQUENCE)))  # the scans after the last save
     assert_same_run(whole, resumed)
@@ -109,7 +89,7 @@ def test_a_save_cut_short_leaves_the_last_whole_one(tmp_path, whole, monkeypatch
     ]  # no temporary file left
     with (journal / run_journal.STATE).open("rb") as f:
         assert pickle.load(f)["progress"].next == 19
-    rest = Watched()
+    rest = WatchedSequence(SEQUENCE)
     assert_same_run(whole, run(tmp_path, rest))
     assert rest.loaded == list(range(19, len(SEQUENCE)))
 

@@ -72,3 +72,23 @@ def toy_eval_config(out, **changes):
 
     base = dict(checkpoint="random", model="tiny", exclude=10, k=4, out=str(out), progress=False)
     return EvalConfig(**{**base, **changes})
+
+
+class WatchedSequence:
+    """``base`` (a sequence), keeping the indices of the scans loaded in ``loaded``, as if the
+    process were stopped (Ctrl-C) when loading scan ``stop_at``."""
+
+    def __init__(self, base, stop_at: int | None = None):
+        self.base, self.stop_at, self.loaded = base, stop_at, []
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def __getitem__(self, i: int):
+        if i == self.stop_at:
+            raise KeyboardInterrupt
+        self.loaded.append(i)
+        return self.base[i]
