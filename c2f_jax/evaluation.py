@@ -542,7 +542,7 @@ def recognizer_config(config: EvalConfig, num_scans: int) -> RecognizerConfig:
     )
 
 
-# settings that change what a pass computes neither: where it writes, how it shows progress
+# settings that do not change what a pass computes (where it writes, what it shows)
 _UNJOURNALED = ("out", "plots", "progress", "focus_query", "save_map", "journal_every")
 
 
