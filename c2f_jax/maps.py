@@ -12,8 +12,8 @@ a config that needs keys the map does not hold; keys it does not need are droppe
 writes a temporary file beside the target and renames it, so a process killed mid-save leaves
 the previous map whole. A map may also be saved in parts (``save_map(..., start=n)``: the rows
 from ``n`` on) and loaded from the list of them, as a resumable evaluation journals its
-database (:mod:`c2f_jax.run_journal`). After loading, ``process`` appends the new scans after the map's rows
-(their indices continue from ``len(map)``).
+database (:mod:`c2f_jax.run_journal`). After loading, ``process`` appends the new scans after
+the map's rows (their indices continue from ``len(map)``).
 """
 
 from __future__ import annotations
