@@ -15,6 +15,7 @@ machine's own runs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -134,6 +135,9 @@ class RunJournal:
         self._last = time.monotonic()
 
     def clear(self) -> None:
-        """Delete the journal (the run's results are written)."""
+        """Delete the journal (the run's results are written), and its parent folder if that is
+        left empty."""
         shutil.rmtree(self.folder, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            self.folder.parent.rmdir()
         self._parts, self._rows = [], 0

@@ -124,7 +124,7 @@ def test_a_stopped_split_resumes_and_a_finished_pass_is_reused(tmp_path):
     assert rest.loaded == list(range(40, len(rest)))  # from the journal's last save on
     for key in ("ad", "cf"):
         assert resumed[key] == fresh[key]
-    assert not list((resume / ".journal").iterdir())
+    assert not (resume / ".journal").exists()  # the pass's journal, and the emptied folder
     again = WatchedSequence(ToySequence())
     assert recall_split.table({"toy": split(again)}) == recall_split.table({"toy": resumed})
     assert again.loaded == []  # this very pass finished before: its figures, nothing run

@@ -64,7 +64,7 @@ def test_a_stopped_evaluation_resumes_from_its_journal(tmp_path, whole):
     assert_same_run(whole, resumed)
     assert resumed[1]["resumed_at"] == 31 and whole[1]["resumed_at"] == 0
     assert resumed[1]["pass_s"] > resumed[1]["resumed_s"] > 0
-    assert journals(tmp_path) == []  # written results, then the journal removed
+    assert not (tmp_path / ".journal").exists()  # results written, then the journal removed
 
 
 def test_a_save_cut_short_leaves_the_last_whole_one(tmp_path, whole, monkeypatch):
